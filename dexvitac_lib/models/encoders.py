@@ -112,3 +112,27 @@ class TouchEncoder(nn.Module):
                                   f"got {got}")
             feats.append(self.f_h(hand))
         return self.phi(torch.cat(feats, dim=-1))
+
+
+# =========================================================================== checkpoints
+TOUCH_CKPT = "touch_encoder"
+
+
+def save_touch_encoder(encoder: TouchEncoder, folder, metadata: dict | None = None):
+    """Save ``folder/touch_encoder.safetensors`` + ``touch_encoder.json`` (config + metadata)."""
+    from .checkpoint import save_checkpoint
+
+    return save_checkpoint(encoder.state_dict(), folder, TOUCH_CKPT,
+                           {"touch_encoder": encoder.cfg.to_dict(), "metadata": metadata or {}})
+
+
+def load_touch_encoder(folder) -> TouchEncoder:
+    """Rebuild a :class:`TouchEncoder` from :func:`save_touch_encoder`'s folder."""
+    from .checkpoint import load_checkpoint, load_into
+
+    tensors, config = load_checkpoint(folder, TOUCH_CKPT)
+    if "touch_encoder" not in config:
+        raise ConfigError(f"{folder}: {TOUCH_CKPT}.json has no 'touch_encoder' config")
+    enc = TouchEncoder(TouchEncoderConfig.from_dict(config["touch_encoder"]))
+    load_into(enc, tensors, f"{folder}/{TOUCH_CKPT}.safetensors")
+    return enc
