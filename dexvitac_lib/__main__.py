@@ -1,4 +1,4 @@
-"""The command line: ``python -m dexvitac_lib <stage> ...``, one subcommand per stage.
+"""The command line: python -m dexvitac_lib <stage> ..., one subcommand per stage.
 
 A stage adds itself with one function decorated ``@subcommand``: it declares its
 arguments on the parser it is given and returns the function that runs it. Heavy modules
@@ -19,6 +19,35 @@ from .errors import DexViTacError
 TASK_NAMES = ("pipetting", "erasing", "insertion", "fruit")
 """The four task scenes (sim/tasks); listed here so the CLI need not import the simulator."""
 
+class _RobotChoices:
+    """The robot registry's names as argparse choices, imported only when a command or its
+    help needs them (the registry loads the hand models, so ``info`` stays light)."""
+
+    def _names(self) -> tuple[str, ...]:
+        from .retarget.robots import robot_names
+
+        return robot_names()
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._names()
+
+    def __iter__(self):
+        return iter(self._names())
+
+
+ROBOT_CHOICES = _RobotChoices()
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Shows each option's default (when it has a meaningful one and the help does not say it)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" not in text and action.default not in (None, False, argparse.SUPPRESS) and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
 Runner = Callable[[argparse.Namespace], int | None]
 _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], Runner]] = []
 
@@ -36,8 +65,10 @@ def _info(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     def run(args: argparse.Namespace) -> int:
+        from .folders import expect_folder
         from .info import format_summary, summarize
 
+        expect_folder(args.path, "episode", "session")
         summary = summarize(args.path)
         print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
         return 0
@@ -51,7 +82,7 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
     p = sub.add_parser("collect", help="record a session of episodes (simulated rig, or synthetic sources)")
     p.add_argument("--task", choices=(*TASK_NAMES, "all"), required=True, help="a task, or all four")
     p.add_argument("--episodes", type=int, required=True, help="number of episodes (per task)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the first episode")
     p.add_argument("--out", type=Path, required=True, help="new session folder")
     p.add_argument("--synthetic", action="store_true", help="synthetic sources instead of the simulated rig")
     p.add_argument("--duration", type=float, default=None, help="episode length, s (synthetic: default 5)")
@@ -62,8 +93,10 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--operators", nargs="+", default=None, help="simulated rig: operator names, taking turns")
 
     def run(args: argparse.Namespace) -> int:
+        from .folders import expect_new_folder
         from .session import demos_per_hour
 
+        expect_new_folder(args.out)
         collect_session = None if args.synthetic else _sim_collect()
         if collect_session is not None:
             kw = {} if args.duration is None else {"duration_s": args.duration}
@@ -101,8 +134,10 @@ def _align(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
 
     def run(args: argparse.Namespace) -> int:
+        from .folders import expect_folder
         from .sync import align_session
 
+        expect_folder(args.session, "session")
         report = align_session(args.session, args.out, method=args.method, workers=args.workers)
         n_ok, failed = len(report["training_episodes"]), report["failed"]
         print(f"aligned {len(report['episodes'])} episodes ({args.method}) -> {args.out}: "
@@ -118,14 +153,16 @@ def _align(sub: argparse._SubParsersAction) -> Runner:
 @subcommand
 def _denoise(sub: argparse._SubParsersAction) -> Runner:
     p = sub.add_parser("denoise", help="tactile denoising (Eq. 4, dynamic baseline) of aligned episodes")
-    p.add_argument("aligned", type=Path, help="output folder of `align`")
+    p.add_argument("aligned", type=Path, help="the output folder of align")
     p.add_argument("--out", type=Path, required=True, help="output folder: <episode_id>/denoised.npz")
     p.add_argument("--variant", choices=("dynamic", "static"), default="dynamic", help="baseline estimate")
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
 
     def run(args: argparse.Namespace) -> int:
         from .denoise import denoise_aligned
+        from .folders import expect_folder
 
+        expect_folder(args.aligned, "aligned")
         report = denoise_aligned(args.aligned, args.out, variant=args.variant, workers=args.workers)
         print(f"denoised {len(report['episodes'])} episodes -> {args.out} ({len(report['failed'])} failed)")
         for episode_id, error in sorted(report["failed"].items()):
@@ -139,14 +176,16 @@ def _denoise(sub: argparse._SubParsersAction) -> Runner:
 @subcommand
 def _export(sub: argparse._SubParsersAction) -> Runner:
     p = sub.add_parser("export", help="write the processed episodes that passed the quality gate as a training dataset")
-    p.add_argument("processed", type=Path, help="output folder of `process` (aligned/, denoised/, retargeted/)")
+    p.add_argument("processed", type=Path, help="the output folder of process (aligned/, denoised/, retargeted/)")
     p.add_argument("--format", choices=("lerobot",), default="lerobot", help="dataset format (LeRobotDataset v3.0)")
     p.add_argument("--out", type=Path, required=True, help="new dataset folder")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset (once the new one is complete)")
 
     def run(args: argparse.Namespace) -> int:
         from .dataset_export import export_lerobot
+        from .folders import expect_folder
 
+        expect_folder(args.processed, "processed")
         info = export_lerobot(args.processed, args.out, overwrite=args.overwrite, progress=True)
         print(f"exported {info['total_episodes']} episodes, {info['total_frames']} frames "
               f"({info['codebase_version']}, {info['fps']} fps) -> {args.out}")
@@ -164,8 +203,13 @@ def _view(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--out", type=Path, default=None, help="write an .rrd file instead of spawning the viewer")
 
     def run(args: argparse.Namespace) -> int:
+        from .folders import expect_folder
         from .viewer import view
 
+        if args.processed is not None:
+            expect_folder(args.processed, "processed")
+        else:
+            expect_folder(args.episode, "episode")
         if args.out is None:
             print("streaming to a new Rerun viewer (on a machine without a display none opens: use --out file.rrd)")
         out = view(args.episode, args.out, args.processed)
@@ -182,14 +226,17 @@ def _process(sub: argparse._SubParsersAction) -> Runner:
     p = sub.add_parser("process", help="align -> denoise -> retarget -> export a session (skips completed stages)")
     p.add_argument("session", type=Path, help="session folder (with session.json)")
     p.add_argument("--out", type=Path, required=True, help="processed folder (stage folders + lerobot/ dataset)")
-    p.add_argument("--robot", default="inspire_xarm6", help="embodiment to retarget to")
+    p.add_argument("--robot", default="inspire_xarm6", choices=ROBOT_CHOICES, metavar="ROBOT",
+                   help="embodiment to retarget to: %(choices)s")
     p.add_argument("--method", choices=("paper", "offset"), default="paper", help="alignment method")
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
     p.add_argument("--force", action="store_true", help="redo every stage")
 
     def run(args: argparse.Namespace) -> int:
+        from .folders import expect_folder
         from .pipeline import ProcessConfig, process
 
+        expect_folder(args.session, "session")
         cfg = ProcessConfig(robot=args.robot, method=args.method, workers=args.workers)
         res = process(args.session, args.out, progress=True, config=cfg, force=args.force)
         stages = ", ".join(f"{k} {v}" for k, v in res["stages"].items())
@@ -208,15 +255,20 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("aligned", type=Path, help="output root of the alignment stage")
     p.add_argument("--session", type=Path, default=None,
                    help="the recorded session (default: read from the aligned root's session_report.json)")
-    p.add_argument("--robot", default="inspire_xarm6", help="embodiment, e.g. inspire_xarm6, inspire_panda, allegro_xarm6")
+    p.add_argument("--robot", default="inspire_xarm6", choices=ROBOT_CHOICES, metavar="ROBOT",
+                   help="embodiment: %(choices)s")
     p.add_argument("--out", type=Path, required=True, help="output root (<episode_id>/retargeted.parquet)")
     p.add_argument("--calibration", type=Path, default=None, help="R_c2b calibration JSON (default: see retarget.stage)")
     p.add_argument("--workers", type=int, default=1, help="episodes retargeted in parallel")
     p.add_argument("--replay", action="store_true", help="then replay each episode on the simulated robot (success per task)")
 
     def run(args: argparse.Namespace) -> int:
+        from .folders import expect_folder
         from .retarget.stage import retarget_session
 
+        expect_folder(args.aligned, "aligned")
+        if args.session is not None:
+            expect_folder(args.session, "session")
         rep = retarget_session(args.aligned, args.session, args.robot, args.out, progress=True,
                                calibration=args.calibration, workers=args.workers)
         t = rep["totals"]
@@ -251,9 +303,18 @@ def _sim_collect():
     return collect_session
 
 
+class _Parser(argparse.ArgumentParser):
+    """Subcommand parsers with the defaults shown in --help."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m dexvitac_lib", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = argparse.ArgumentParser(prog="python -m dexvitac_lib", description=__doc__.split("\n")[0],
+                                     formatter_class=_HelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
     for add in _SUBCOMMANDS:
         add(sub)
     return parser

@@ -27,9 +27,11 @@ Features (per frame):
     observation.images.fisheye  video (H, W, 3) uint8, the fisheye camera frame matched to the anchor
     observation.tactile         float32 (5, 8, 16) N, denoised taxel forces
     observation.glove           float32 (19,) deg, ``streams.STRETCH_SPREAD``
-    observation.state           float32 (N_arm + 6,) rad: robot arm joints + hand actuators
-    action                      float32 (13,): end-effector pose (x, y, z m; qx, qy, qz, qw, base
-                                frame) + 6 hand actuators (rad), the retargeted target at t
+    observation.state           float32 (N_arm + N_hand,) rad: robot arm joints + hand actuators
+    action                      float32 (7 + N_hand,): end-effector pose (x, y, z m; qx, qy, qz, qw,
+                                base frame) + the hand actuators (rad), the retargeted target at t
+                                (N_hand from the robot's definition: Inspire 6, Allegro 16; the
+                                names are in info.json's ``features``)
     timestamp (frame_index / fps, s), frame_index, episode_index, index, task_index.
 
 An anchor without a camera or glove match (``<NA>`` in aligned.parquet) takes the nearest
@@ -80,7 +82,6 @@ PARTIAL_SUFFIX = ".partial"
 POINTER_FILE = "process.json"
 STAGE_DIRS = {"align": "aligned", "denoise": "denoised", "retarget": "retargeted", "export": "lerobot"}
 RETARGETED_FILE = "retargeted.parquet"
-HAND_COLUMNS = ("hand_thumb_yaw", "hand_thumb_pitch", "hand_index", "hand_middle", "hand_ring", "hand_little")
 EE_COLUMNS = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
 STATS_KEYS = ("min", "max", "mean", "std", "count")
 
@@ -127,6 +128,7 @@ class ProcessedLayout:
     aligned: Path
     denoised: Path
     retargeted: Path
+    robot: str | None = None
 
     @property
     def inputs(self) -> tuple[Path, ...]:
@@ -138,7 +140,8 @@ def processed_layout(root: str | Path) -> ProcessedLayout:
     """Locate the stage folders and the session of a processed folder.
 
     The session comes from ``process.json`` (``session_dir``, relative to the processed
-    folder or absolute), else from the alignment's session report.
+    folder or absolute), else from the alignment's session report; the robot from
+    ``process.json``'s ``robot``.
     """
     from . import sync
 
@@ -146,13 +149,14 @@ def processed_layout(root: str | Path) -> ProcessedLayout:
     if not root.is_dir():
         raise RecordingError(root, "processed folder not found")
     aligned = root / STAGE_DIRS["align"]
-    session_dir = None
+    session_dir = robot = None
     pointer = root / POINTER_FILE
     if pointer.exists():
         try:
-            session_dir = json.loads(pointer.read_text()).get("session_dir")
+            doc = json.loads(pointer.read_text())
         except (OSError, ValueError) as exc:
             raise RecordingError(pointer, f"unreadable ({exc})") from None
+        session_dir, robot = doc.get("session_dir"), doc.get("robot")
     if session_dir is None and (aligned / sync.SESSION_REPORT_FILE).exists():
         session_dir = _read_json(aligned / sync.SESSION_REPORT_FILE).get("session_dir")
     if session_dir is None:
@@ -160,7 +164,17 @@ def processed_layout(root: str | Path) -> ProcessedLayout:
     session_path = Path(session_dir)
     if not session_path.is_absolute():
         session_path = root / session_path
-    return ProcessedLayout(root, session_path, aligned, root / STAGE_DIRS["denoise"], root / STAGE_DIRS["retarget"])
+    return ProcessedLayout(root, session_path, aligned, root / STAGE_DIRS["denoise"], root / STAGE_DIRS["retarget"], robot)
+
+
+def robot_hand_columns(layout: ProcessedLayout) -> tuple[str, ...]:
+    """The ``hand_*`` columns of the processed folder's robot, from the robot's definition
+    (``retarget.stage.hand_columns``); RecordingError when process.json names no robot."""
+    if not layout.robot:
+        raise RecordingError(layout.root / POINTER_FILE, "names no robot: which embodiment was retargeted?")
+    from .retarget.stage import hand_columns
+
+    return hand_columns(layout.robot)
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -185,9 +199,10 @@ class EpisodeFrames:
     """One episode ready for export (N frames).
 
     Attributes: episode_id, task; outcome (the demonstration's, from session.json); tactile (N,5,8,16) float32 N; glove (N,19) float32 deg;
-    state (N,S) float32 rad; action (N,13) float32; jpeg (N,) object array of bytes;
+    state (N,S) float32 rad; action (N,A) float32; jpeg (N,) object array of bytes;
     filled: stream -> anchors whose message was borrowed from a neighbour;
-    state_names: the S names of ``state`` (arm_j1..arm_jN, then the hand actuators).
+    state_names: the S names of ``state`` (arm_j1..arm_jN, then the hand actuators);
+    action_names: the A names of ``action`` (EE_COLUMNS, then the hand actuators).
     """
 
     episode_id: str
@@ -200,6 +215,7 @@ class EpisodeFrames:
     filled: dict[str, int] = field(default_factory=dict)
     state_names: list[str] = field(default_factory=list)
     outcome: str | None = None
+    action_names: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return int(self.tactile.shape[0])
@@ -218,8 +234,11 @@ def _fill_index(col: pd.Series, path: Path, stream: str) -> tuple[np.ndarray, in
     return filled.to_numpy(np.int64), missing
 
 
-def load_episode_frames(layout: ProcessedLayout, episode_id: str, task: str, bag_dir: Path) -> EpisodeFrames:
+def load_episode_frames(layout: ProcessedLayout, episode_id: str, task: str, bag_dir: Path,
+                        hand_cols: tuple[str, ...] | None = None) -> EpisodeFrames:
     """Gather one episode's frames from the stage outputs and its bag.
+
+    ``hand_cols``: the robot's hand columns (default: :func:`robot_hand_columns`).
 
     Raises RecordingError naming the file when a stage output is missing, mismatched, or
     holds NaN (with the frame).
@@ -245,13 +264,14 @@ def load_episode_frames(layout: ProcessedLayout, episode_id: str, task: str, bag
     except Exception as exc:  # pyarrow raises several types for damaged files
         raise RecordingError(rt_path, f"unreadable ({exc.__class__.__name__}: {exc})") from None
     arm_cols = sorted((c for c in rt.columns if c.startswith("arm_j")), key=lambda c: int(c[5:]) if c[5:].isdigit() else 0)
-    missing = [c for c in ("t_anchor_ns", *HAND_COLUMNS, *EE_COLUMNS) if c not in rt.columns]
+    hand_cols = list(hand_cols or robot_hand_columns(layout))
+    missing = [c for c in ("t_anchor_ns", *hand_cols, *EE_COLUMNS) if c not in rt.columns]
     if missing or not arm_cols:
-        raise RecordingError(rt_path, f"lacks columns {missing or ['arm_j1..arm_jN']}")
+        raise RecordingError(rt_path, f"lacks columns {missing or ['arm_j1..arm_jN']} of robot {layout.robot!r}")
     if len(rt) != n or not np.array_equal(rt["t_anchor_ns"].to_numpy(np.int64), anchors):
         raise RecordingError(rt_path, f"{len(rt)} retargeted rows do not match the {n} aligned anchors")
-    state = rt[[*arm_cols, *HAND_COLUMNS]].to_numpy(np.float32)
-    action = rt[[*EE_COLUMNS, *HAND_COLUMNS]].to_numpy(np.float32)
+    state = rt[[*arm_cols, *hand_cols]].to_numpy(np.float32)
+    action = rt[[*EE_COLUMNS, *hand_cols]].to_numpy(np.float32)
 
     ep = bag.read_episode(bag_dir, streams=["camera", "glove"])
     filled = {}
@@ -259,7 +279,8 @@ def load_episode_frames(layout: ProcessedLayout, episode_id: str, task: str, bag
     glove_idx, filled["glove"] = _fill_index(table["glove_index"], aligned_dir / sync.ALIGNED_FILE, "glove")
     jpeg = ep["camera"].fields["jpeg"][cam_idx]
     glove = stretch_spread(np.asarray(ep["glove"].fields["ergonomics"], np.float32)[glove_idx]).astype(np.float32)
-    frames = EpisodeFrames(episode_id, task, tactile, glove, state, action, jpeg, filled, [*arm_cols, *HAND_COLUMNS])
+    frames = EpisodeFrames(episode_id, task, tactile, glove, state, action, jpeg, filled, [*arm_cols, *hand_cols],
+                           action_names=[*EE_COLUMNS, *hand_cols])
     check_finite(frames)
     return frames
 
@@ -287,10 +308,11 @@ def iter_export_episodes(layout: ProcessedLayout, exclude: Iterable[str] = ()) -
 
     session = load_session(layout.session_dir)
     keep = set(passing_episodes(layout)) - set(exclude)
+    hand_cols = robot_hand_columns(layout)
     for rec in session.episodes:
         if rec.episode_id in keep:
             check_name(rec.episode_id, "episode id")
-            frames = load_episode_frames(layout, rec.episode_id, rec.task, session.episode_dir(rec))
+            frames = load_episode_frames(layout, rec.episode_id, rec.task, session.episode_dir(rec), hand_cols)
             frames.outcome = rec.outcome  # so a policy can be trained on successes only
             yield frames
 
@@ -373,8 +395,9 @@ def _feature(dtype: str, shape: tuple[int, ...], names: Any) -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(shape), "names": names}
 
 
-def build_features(state_names: list[str], image_hw: tuple[int, int], video: VideoConfig) -> dict[str, Any]:
-    """The info.json ``features`` dict of a DexViTac export."""
+def build_features(state_names: list[str], action_names: list[str], image_hw: tuple[int, int],
+                   video: VideoConfig) -> dict[str, Any]:
+    """The info.json ``features`` dict of a DexViTac export (state and action widths from their names)."""
     h, w = image_hw
     return {
         IMAGE_KEY: {
@@ -386,7 +409,7 @@ def build_features(state_names: list[str], image_hw: tuple[int, int], video: Vid
         "observation.tactile": _feature("float32", TACTILE_SHAPE, ["finger", "row", "col"]),
         "observation.glove": _feature("float32", (len(STRETCH_SPREAD),), list(STRETCH_SPREAD)),
         "observation.state": _feature("float32", (len(state_names),), list(state_names)),
-        "action": _feature("float32", (len(EE_COLUMNS) + len(HAND_COLUMNS),), [*EE_COLUMNS, *HAND_COLUMNS]),
+        "action": _feature("float32", (len(action_names),), list(action_names)),
         "timestamp": _feature("float32", (1,), None),
         "frame_index": _feature("int64", (1,), None),
         "episode_index": _feature("int64", (1,), None),
@@ -554,7 +577,7 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
                 if writer is None:
                     video_path = tmp / VIDEO_PATH.format(video_key=IMAGE_KEY, chunk_index=0, file_index=0)
                     writer = _VideoWriter(video_path, rgb.shape[:2], video)
-                    features = build_features(state_names, rgb.shape[:2], video)
+                    features = build_features(state_names, frames.action_names, rgb.shape[:2], video)
                 if rgb.shape[:2] != tuple(features[IMAGE_KEY]["shape"][:2]):
                     raise RecordingError(frames.episode_id, f"camera frame {k} is {rgb.shape[:2]}, the dataset's video is "
                                          f"{features[IMAGE_KEY]['shape'][:2]}", stream="camera")

@@ -131,7 +131,7 @@ def _log_processed(rec, rr, processed: Path, episode_id: str, t0: int) -> None:
     import pandas as pd
 
     from . import denoise
-    from .dataset_export import EE_COLUMNS, HAND_COLUMNS, RETARGETED_FILE, STAGE_DIRS, check_name
+    from .dataset_export import EE_COLUMNS, RETARGETED_FILE, STAGE_DIRS, check_name
 
     check_name(episode_id, "episode id")
     den_dir = processed / STAGE_DIRS["denoise"] / episode_id
@@ -146,7 +146,7 @@ def _log_processed(rec, rr, processed: Path, episode_id: str, t0: int) -> None:
         t = _seconds(rt["t_anchor_ns"].to_numpy(np.int64), t0)
         ee = rt[list(EE_COLUMNS)].to_numpy(np.float64)
         _poses(rec, rr, "world/robot_base/ee", t, ee[:, :3], ee[:, 3:])
-        for c in [c for c in rt.columns if c.startswith("arm_j")] + list(HAND_COLUMNS):
+        for c in [c for c in rt.columns if c.startswith(("arm_j", "hand_"))]:  # the robot's own joints
             _scalars(rec, rr, f"robot/joints/{c}", t, rt[c].to_numpy(np.float64))
 
 
@@ -173,7 +173,10 @@ def view(episode: str | Path, out: str | Path | None = None, processed: str | Pa
     bag_dir, episode_id = resolve_episode(episode, processed)
     if out is not None:
         rec = build_recording(bag_dir, processed, episode_id, out=out)
+        # Closing the file sink writes the .rrd footer now; a flush alone leaves it to
+        # garbage collection, and a reader opening the file before then finds it incomplete.
         rec.flush()
+        rec.disconnect()
         return Path(out)
     return build_recording(bag_dir, processed, episode_id, spawn=True)
 
@@ -181,11 +184,11 @@ def view(episode: str | Path, out: str | Path | None = None, processed: str | Pa
 def plot_item(dataset, i: int, fps: float | None = None):
     """A matplotlib figure of loader item ``i`` (a :class:`~dexvitac_lib.dataset_loader.ChunkDataset`):
     the fisheye frame, the tactile heat map (colour scale 0 .. the frame's largest taxel
-    force) and the action chunk (end-effector position change, m, and the six hand
-    actuators, rad; padded steps shaded), in physical units."""
+    force) and the action chunk (end-effector position change, m, and the robot's hand
+    actuators, rad, named from the dataset's features; padded steps shaded), in physical units."""
     import matplotlib.pyplot as plt
 
-    from .dataset_export import EE_COLUMNS, HAND_COLUMNS, IMAGE_KEY
+    from .dataset_export import EE_COLUMNS, IMAGE_KEY
 
     it = dataset.raw(i)
     fps = fps or dataset.fps
@@ -205,7 +208,8 @@ def plot_item(dataset, i: int, fps: float | None = None):
         ax[2].plot(t, a[:, j] - a[0, j], label=name)
     ax[2].set_ylabel("end effector - start (m)", fontsize=7)
     hand = ax[2].twinx()
-    for j, name in enumerate(HAND_COLUMNS):
+    hand_names = dataset.features["action"]["names"][len(EE_COLUMNS):]
+    for j, name in enumerate(hand_names):
         hand.plot(t, a[:, len(EE_COLUMNS) + j], lw=0.8, ls="--", label=name.removeprefix("hand_"))
     hand.set_ylabel("hand actuators (rad, dashed)", fontsize=7)
     if it["action_is_pad"].any():

@@ -16,9 +16,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from dataset_fixtures import make_processed
+from dataset_fixtures import arm_joints, make_processed
 from dexvitac_lib import bag, dataset_export as dx, dataset_loader as dl, sync
 from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.retarget.robots import robot_names
+from dexvitac_lib.retarget.stage import hand_columns
 from dexvitac_lib.session import load_session
 from dexvitac_lib.streams import stretch_spread
 
@@ -50,7 +52,9 @@ def test_layout_and_metadata_follow_v30(exported):
     assert f["observation.tactile"]["shape"] == [5, 8, 16] and f["observation.tactile"]["dtype"] == "float32"
     assert f["observation.glove"]["shape"] == [19]
     assert f["action"]["shape"] == [13] and f["action"]["names"][:7] == list(dx.EE_COLUMNS)
-    assert f["observation.state"]["names"] == [f"arm_j{j}" for j in range(1, 7)] + list(dx.HAND_COLUMNS)
+    hand = list(hand_columns("inspire_xarm6"))
+    assert len(hand) == 6 and f["action"]["names"][7:] == hand
+    assert f["observation.state"]["names"] == [f"arm_j{j}" for j in range(1, 7)] + hand
     assert f[dx.IMAGE_KEY]["dtype"] == "video" and f[dx.IMAGE_KEY]["shape"] == [48, 64, 3]
     assert (ds / "videos" / dx.IMAGE_KEY / "chunk-000" / "file-000.mp4").exists()
     assert not (ds / dx.IN_PROGRESS_FILE).exists()
@@ -71,6 +75,34 @@ def test_layout_and_metadata_follow_v30(exported):
     tasks = pd.read_parquet(ds / dx.TASKS_PATH)
     assert tasks.index.tolist() == ["pipetting"] and tasks["task_index"].tolist() == [0]
     assert list(eps["tasks"].iloc[0]) == ["pipetting"]
+
+
+@pytest.mark.parametrize("robot", robot_names())
+def test_every_registry_robot_exports_and_loads(robot, tmp_path):
+    """One episode per robot of the registry: the hand columns and the action width come
+    from the robot's definition (the Allegro hands have 16 actuators, the Inspire 6)."""
+    proc = make_processed(tmp_path, episodes=1, duration_s=0.6, seed=1, robot=robot)
+    ds = tmp_path / "dataset"
+    info = dx.export_lerobot(proc, ds)
+    hand = list(hand_columns(robot))
+    n_arm = arm_joints(robot)
+    assert info["robot_type"] == robot and info["total_episodes"] == 1
+    assert info["features"]["action"]["names"] == [*dx.EE_COLUMNS, *hand]
+    assert info["features"]["action"]["shape"] == [7 + len(hand)]
+    assert info["features"]["observation.state"]["shape"] == [n_arm + len(hand)]
+    item = dl.ChunkDataset(ds, dl.LoaderConfig(horizon=4, split="all"))[0]
+    assert tuple(item["action"].shape) == (4, 7 + len(hand))
+    assert tuple(item["observation.state"].shape) == (n_arm + len(hand),)
+    rt = pd.read_parquet(proc / "retargeted" / sorted(p.name for p in (proc / "retargeted").iterdir())[0] / dx.RETARGETED_FILE)
+    np.testing.assert_array_equal(item["action"][0].numpy(), rt[[*dx.EE_COLUMNS, *hand]].iloc[0].to_numpy(np.float32))
+
+
+def test_export_refuses_a_table_lacking_the_robots_columns(tmp_path):
+    proc = make_processed(tmp_path, episodes=1, duration_s=0.6, seed=1, robot="inspire_xarm6")
+    pointer = json.loads((proc / dx.POINTER_FILE).read_text())
+    (proc / dx.POINTER_FILE).write_text(json.dumps({**pointer, "robot": "allegro_xarm6"}))
+    with pytest.raises(RecordingError, match="lacks columns.*allegro_xarm6"):
+        dx.export_lerobot(proc, tmp_path / "dataset")
 
 
 def test_round_trip_equals_input(exported):
