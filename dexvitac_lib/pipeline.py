@@ -8,28 +8,45 @@
     OUT/aligned/         OUT/denoised/   OUT/retargeted/   OUT/lerobot/  (the dataset)
 
 Each stage folder gets a completion marker, ``_COMPLETE.json``, written last, holding
-the fingerprint of what the stage read (the stat of every input file - path, size,
-mtime - and the stage's settings). A stage whose marker matches is skipped; a stage
+the fingerprint of what the stage read and what ran: the stat of every input file (path,
+size, mtime), the stage's full settings (its config dataclass, every field) and a hash of
+the stage's code (the source of its entry module and of every ``dexvitac_lib`` module it
+imports, transitively). A stage whose marker matches is skipped; a stage
 without a marker (interrupted) or with a stale one (inputs or settings changed) is
 removed and redone. A redone stage rewrites its files, which changes the fingerprint
 of the stages reading them, so exactly the stages downstream of a change are redone.
 """
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import os
 import shutil
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable
 
 from . import __version__
 from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot
+from .denoise import DenoiseConfig
 from .errors import ConfigError, RecordingError
+from .quality import QualityConfig
+from .sync import SyncConfig
 
 STAGES = ("align", "denoise", "retarget", "export")
 MARKER_FILE = "_COMPLETE.json"
+STAGE_MODULES = {"align": "dexvitac_lib.sync", "denoise": "dexvitac_lib.denoise",
+                 "retarget": "dexvitac_lib.retarget.stage", "export": "dexvitac_lib.dataset_export"}
+"""The entry module of each stage; its code hash covers what it imports from the package."""
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def _retarget_config():
+    from .retarget.stage import RetargetConfig  # loads the hand models: only when a config is built
+
+    return RetargetConfig()
 
 
 @dataclass(frozen=True)
@@ -39,6 +56,8 @@ class ProcessConfig:
     robot: embodiment name (``retarget.robot_names()``). method: alignment method
     ("paper" / "offset"). variant: denoising baseline ("dynamic" / "static").
     workers: episodes processed in parallel. video: export encoder settings.
+    sync / quality / denoise / retarget: the stages' own configs (every field goes into
+    the stage's fingerprint).
     """
 
     robot: str = "inspire_xarm6"
@@ -46,6 +65,10 @@ class ProcessConfig:
     variant: str = "dynamic"
     workers: int = 2
     video: VideoConfig = field(default_factory=VideoConfig)
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
+    denoise: DenoiseConfig = field(default_factory=DenoiseConfig)
+    retarget: Any = field(default_factory=_retarget_config)  # retarget.stage.RetargetConfig
 
     def __post_init__(self) -> None:
         from .denoise import VARIANTS
@@ -75,9 +98,62 @@ def files_fingerprint(*folders: Path) -> list[list[Any]]:
     return rows
 
 
+def _module_file(name: str, package_dir: Path) -> Path | None:
+    """The source file of module ``dexvitac_lib.<...>`` (a package's ``__init__.py``), if any."""
+    parts = name.split(".")[1:]
+    base = package_dir.joinpath(*parts)
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+def _imported_modules(f: Path, name: str, package: str) -> set[str]:
+    """Package modules that the source ``f`` (module ``name``) imports, anywhere in it."""
+    out: set[str] = set()
+    is_pkg = f.name == "__init__.py"
+    for node in ast.walk(ast.parse(f.read_text(), str(f))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.split(".")[0] == package)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                parent = name.split(".")[: len(name.split(".")) - node.level + (1 if is_pkg else 0)]
+                base = ".".join(parent + ([node.module] if node.module else []))
+            else:
+                base = node.module or ""
+            if base.split(".")[0] != package:
+                continue
+            out.add(base)
+            out.update(f"{base}.{a.name}" for a in node.names)  # `from . import sync` names modules
+    return out
+
+
+@lru_cache(maxsize=None)
+def code_hash(module: str, package_dir: Path = _PACKAGE_DIR) -> str:
+    """sha256 over the source of ``module`` and of every module of its package it imports
+    (transitively, imports inside functions included), so an edit to any code a stage
+    runs changes the stage's fingerprint."""
+    package = module.split(".")[0]
+    seen: dict[str, Path] = {}
+    todo = [module]
+    while todo:
+        name = todo.pop()
+        f = _module_file(name, package_dir)
+        if name in seen or f is None:
+            continue
+        seen[name] = f
+        todo.extend(_imported_modules(f, name, package) - set(seen))
+    h = hashlib.sha256()
+    for name in sorted(seen):
+        h.update(name.encode() + b"\0" + seen[name].read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def fingerprint(stage: str, settings: dict[str, Any], *inputs: Path) -> str:
-    """sha256 of the stage name, its settings, the library version and its input files."""
-    doc = {"stage": stage, "settings": settings, "version": __version__, "files": files_fingerprint(*inputs)}
+    """sha256 of the stage name, its settings, the library version, the stage's code hash
+    (:func:`code_hash` of ``STAGE_MODULES[stage]``) and its input files."""
+    doc = {"stage": stage, "settings": settings, "version": __version__, "code": code_hash(STAGE_MODULES[stage]),
+           "files": files_fingerprint(*inputs)}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -99,11 +175,12 @@ def write_marker(stage_dir: Path, stage: str, fp: str, summary: dict[str, Any]) 
 
 
 # --------------------------------------------------------------------------- stages
-def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool) -> dict[str, Any]:
+def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None) -> dict[str, Any]:
     """The retargeting stage (``retarget/stage.py``) over every aligned episode."""
     from .retarget import stage
 
-    return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress)
+    kw = {} if config is None else {"config": config}
+    return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress, **kw)
 
 
 def _failed(report: dict[str, Any]) -> dict[str, str]:
@@ -145,16 +222,18 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
     excluded: dict[str, str] = {}
 
     def align() -> dict[str, Any]:
-        rep = align_session(session_dir, d["align"], method=cfg.method, workers=cfg.workers, progress=progress)
+        rep = align_session(session_dir, d["align"], method=cfg.method, workers=cfg.workers, progress=progress,
+                            config=cfg.sync, quality_config=cfg.quality)
         excluded.update(_failed(rep))
         return {"training_episodes": rep["training_episodes"], "failed": rep["failed"]}
 
     def denoise_() -> dict[str, Any]:
-        rep = denoise_aligned(d["align"], d["denoise"], variant=cfg.variant, workers=cfg.workers, progress=progress)
+        rep = denoise_aligned(d["align"], d["denoise"], config=cfg.denoise, variant=cfg.variant, workers=cfg.workers,
+                              progress=progress)
         return {"failed": rep["failed"]}
 
     def retarget() -> dict[str, Any]:
-        rep = run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress)
+        rep = run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress, cfg.retarget)
         return {"failed": _failed(rep)}
 
     def export() -> dict[str, Any]:
@@ -164,9 +243,9 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
         return {"total_episodes": info["total_episodes"], "total_frames": info["total_frames"], "excluded": skip}
 
     plan: list[tuple[str, Callable[[], dict[str, Any]], dict[str, Any], tuple[Path, ...]]] = [
-        ("align", align, {"method": cfg.method}, (session_dir,)),
-        ("denoise", denoise_, {"variant": cfg.variant}, (d["align"],)),
-        ("retarget", retarget, {"robot": cfg.robot}, (d["align"],)),
+        ("align", align, {"method": cfg.method, "sync": asdict(cfg.sync), "quality": asdict(cfg.quality)}, (session_dir,)),
+        ("denoise", denoise_, {"variant": cfg.variant, "denoise": asdict(cfg.denoise)}, (d["align"],)),
+        ("retarget", retarget, {"robot": cfg.robot, "retarget": asdict(cfg.retarget)}, (d["align"],)),
         ("export", export, {"video": asdict(cfg.video)}, (d["align"], d["denoise"], d["retarget"])),
     ]
     status: dict[str, str] = {}

@@ -86,3 +86,36 @@ def test_process_cli_and_bad_input(session, tmp_path, capsys):
     with pytest.raises(ConfigError, match="unknown robot"):
         pipeline.ProcessConfig(robot="no_such_robot")
     shutil.rmtree(out)
+
+
+def test_changed_stage_config_or_code_redoes_the_stage(session, tmp_path, monkeypatch):
+    from dexvitac_lib.denoise import DenoiseConfig
+
+    out = tmp_path / "proc"
+    pipeline.process(session, out, progress=False, config=_cfg())
+    # a changed field of a stage's own config (not only method / variant / robot)
+    res = pipeline.process(session, out, progress=False, config=_cfg(denoise=DenoiseConfig(k_sigma=3.0)))
+    assert res["stages"] == {"align": "skipped", "denoise": "ran", "retarget": "skipped", "export": "ran"}
+    # changed code of a stage (here: its code hash, as an edit of any module it imports gives)
+    real = pipeline.code_hash
+    monkeypatch.setattr(pipeline, "code_hash", lambda m: real(m) + ("x" if m == pipeline.STAGE_MODULES["retarget"] else ""))
+    res = pipeline.process(session, out, progress=False, config=_cfg(denoise=DenoiseConfig(k_sigma=3.0)))
+    assert res["stages"] == {"align": "skipped", "denoise": "skipped", "retarget": "ran", "export": "ran"}
+
+
+def test_code_hash_follows_imports_transitively(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("def f():\n    from . import b  # an import inside a function counts\n    return b\n")
+    (pkg / "b.py").write_text("from pkg.c import X\n")
+    (pkg / "c.py").write_text("X = 1\n")
+    (pkg / "d.py").write_text("Y = 1\n")
+    before = pipeline.code_hash("pkg.a", pkg)
+    (pkg / "d.py").write_text("Y = 2\n")  # not imported by a: no change
+    pipeline.code_hash.cache_clear()
+    assert pipeline.code_hash("pkg.a", pkg) == before
+    (pkg / "c.py").write_text("X = 2\n")  # imported by b, imported by a
+    pipeline.code_hash.cache_clear()
+    assert pipeline.code_hash("pkg.a", pkg) != before
+    pipeline.code_hash.cache_clear()
