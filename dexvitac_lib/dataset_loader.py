@@ -2,20 +2,23 @@
 
 :class:`ChunkDataset` reads an export written by :mod:`dexvitac_lib.dataset_export` (or any
 v3.0 dataset with the same features) with pyarrow and PyAV - no lerobot needed - and gives
-per item (LeRobot's naming)::
+per item (LeRobot's naming), raw values in physical units::
 
-    observation.images.fisheye   (3, H, W) float32, normalised (absent with a feature cache)
+    observation.images.fisheye   (3, H, W) float32 in [0, 1] (absent with a feature cache)
     observation.images.fisheye.features  (D,) float32, from the frozen encoder (with a cache)
-    observation.tactile          (5, 8, 16) float32, normalised
-    observation.glove            (19,) float32, normalised
-    observation.state            (S,) float32, normalised
-    action                       (H, 13) float32, normalised; frames past the episode's end
-                                 repeat its last action and are flagged in
+    observation.tactile          (5, 8, 16) float32 N
+    observation.glove            (19,) float32 deg
+    observation.state            (S,) float32 rad
+    action                       (H, A) float32; frames past the episode's end repeat its
+                                 last action and are flagged in
     action_is_pad                (H,) bool
     episode_index, frame_index, index, task_index (int64), timestamp (float32 s)
 
-Normalisation: ``(x - mean) / (std + 1e-8)`` per feature and element with the dataset's
-``meta/stats.json`` (images: per channel, after scaling to [0, 1]).
+It streams: the non-video features are memory-mapped arrays decoded once from the
+parquet files (:func:`frame_arrays`), the video is decoded on request a few frames at a
+time with a bounded cache (:class:`VideoFrames`), so memory stays flat in the number of
+episodes. Normalisation belongs to the policy: :class:`~dexvitac_lib.dataset_normalize.Normalizer`
+built from ``meta/stats.json`` (``LoaderConfig(normalize=True)`` applies the same one here).
 :func:`split_episodes` draws a seeded, episode-level train/validation split, so no
 validation frame shares an episode with a training frame. :class:`FeatureCache` runs a
 frozen visual encoder once per (episode, frame) and keeps the result (in memory, and on
@@ -23,7 +26,11 @@ disk if asked), not once per epoch.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import shutil
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -34,9 +41,9 @@ import torch
 import torch.utils.data
 
 from .dataset_export import IMAGE_KEY, INFO_PATH, STATS_PATH, VIDEO_PATH, check_complete
+from .dataset_normalize import NORM_EPS, Normalizer  # noqa: F401 - NORM_EPS re-exported
 from .errors import ConfigError, RecordingError
 
-NORM_EPS = 1e-8
 FRAME_KEYS = ("episode_index", "frame_index", "index", "task_index", "timestamp")
 
 
@@ -103,53 +110,170 @@ def read_frames(root: str | Path, info: dict[str, Any] | None = None) -> dict[st
     return {k: v[order] for k, v in out.items()}
 
 
-def decode_video(path: str | Path, n_frames: int | None = None) -> np.ndarray:
-    """All frames of an MP4 as (N, H, W, 3) uint8 RGB, frame k at pts-time k / fps.
+# =========================================================================== streaming
+def default_cache_dir(root: str | Path) -> Path:
+    """Where the decoded-arrays file of the dataset ``root`` goes: ``DEXVITAC_CACHE_DIR``
+    if set, else ``.dexvitac_cache/`` beside the dataset folder."""
+    env = os.environ.get("DEXVITAC_CACHE_DIR")
+    return Path(env).expanduser() if env else Path(root).resolve().parent / ".dexvitac_cache"
 
-    Raises RecordingError naming the file when it cannot be decoded or frames are missing.
+
+def _cache_key(root: Path) -> str:
+    """Changes when the dataset changes: its info.json and the name, size and mtime of its data files."""
+    h = hashlib.sha256(str(root.resolve()).encode() + (root / INFO_PATH).read_bytes())
+    for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
+        st = f.stat()
+        h.update(f"{f.relative_to(root).as_posix()}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:16]
+
+
+def frame_arrays(root: str | Path, info: dict[str, Any] | None = None, cache_dir: str | Path | None = None,
+                 progress: bool = True) -> dict[str, np.ndarray]:
+    """Every non-video feature as a read-only memory-mapped (N, *shape) array, in ``index`` order.
+
+    Built once per dataset version into ``cache_dir`` (default :func:`default_cache_dir`),
+    one data file at a time (so memory stays that of one file), and reused: a process
+    only holds the pages it reads, whatever the number of episodes.
     """
-    import av
-
-    path = Path(path)
-    frames: dict[int, np.ndarray] = {}
-    try:
-        with av.open(str(path)) as c:
-            s = c.streams.video[0]
-            fps = float(s.average_rate or s.guessed_rate)
-            for fr in c.decode(s):
-                k = int(round(float(fr.pts * s.time_base) * fps))
-                frames[k] = fr.to_ndarray(format="rgb24")
-    except (OSError, av.error.FFmpegError) as exc:
-        raise RecordingError(path, f"video undecodable ({exc})", stream="camera") from None
-    n = n_frames if n_frames is not None else (max(frames) + 1 if frames else 0)
-    missing = [k for k in range(n) if k not in frames]
-    if missing:
-        raise RecordingError(path, f"{len(missing)} of {n} video frames missing (first: {missing[0]})", stream="camera")
-    return np.stack([frames[k] for k in range(n)]) if n else np.zeros((0, 0, 0, 3), np.uint8)
-
-
-def read_video_frames(root: str | Path, info: dict[str, Any], episodes: list[dict[str, Any]],
-                      key: str = IMAGE_KEY) -> np.ndarray:
-    """(total_frames, H, W, 3) uint8: each dataset frame's image, in ``index`` order,
-    located through the episodes' video file and from_timestamp."""
     root = Path(root)
-    fps = info["fps"]
-    h, w, _ = info["features"][key]["shape"]
-    out = np.zeros((info["total_frames"], h, w, 3), np.uint8)
-    cache: dict[tuple[int, int], np.ndarray] = {}
-    for ep in episodes:
-        f = (ep[f"videos/{key}/chunk_index"], ep[f"videos/{key}/file_index"])
-        if f not in cache:
-            cache[f] = decode_video(root / VIDEO_PATH.format(video_key=key, chunk_index=f[0], file_index=f[1]))
-        first = int(round(ep[f"videos/{key}/from_timestamp"] * fps))
-        n = ep["length"]
-        video = cache[f]
-        if first + n > len(video):
-            raise RecordingError(root / VIDEO_PATH.format(video_key=key, chunk_index=f[0], file_index=f[1]),
-                                 f"episode {ep['episode_index']} needs frames {first}..{first + n - 1}, "
-                                 f"the video has {len(video)}", stream="camera")
-        out[ep["dataset_from_index"]:ep["dataset_to_index"]] = video[first:first + n]
-    return out
+    info = info or read_info(root)
+    base = Path(cache_dir) if cache_dir is not None else default_cache_dir(root)
+    key = _cache_key(root)
+    folder = base / f"{root.name}-{key}"
+    keys = [k for k, f in info["features"].items() if f["dtype"] not in ("video", "image")]
+    if not (folder / "_COMPLETE").exists():
+        _build_frame_arrays(root, info, keys, folder, progress)
+        for old in base.glob(f"{root.name}-*"):  # earlier versions of this dataset
+            if old != folder and len(old.name) == len(folder.name) and old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
+    return {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in keys}
+
+
+def _build_frame_arrays(root: Path, info: dict[str, Any], keys: list[str], folder: Path, progress: bool) -> None:
+    from tqdm.auto import tqdm
+
+    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise RecordingError(root / "data", "no data files")
+    n = int(info["total_frames"])
+    tmp = folder.with_name(folder.name + f".tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        out = {}
+        for k in keys:
+            shape = info["features"][k]["shape"]
+            shape = () if list(shape) == [1] else tuple(shape)
+            sample = pq.read_table(files[0], columns=[k]).slice(0, 1)
+            dtype = _column_array(sample.column(k), info["features"][k]["shape"]).dtype
+            out[k] = np.lib.format.open_memmap(tmp / f"{k}.npy", "w+", dtype, (n, *shape))
+        seen = np.zeros(n, bool)
+        with tqdm(total=n, desc="loader: decode frame arrays (once)", unit="frame", disable=not progress) as bar:
+            for f in files:
+                t = pq.read_table(f, columns=keys)
+                index = _column_array(t.column("index"), [1]).astype(np.int64)
+                if index.size and (index.min() < 0 or index.max() >= n or seen[index].any()):
+                    raise RecordingError(f, f"frame 'index' values outside 0..{n - 1} or repeated")
+                seen[index] = True
+                for k in keys:
+                    out[k][index] = _column_array(t.column(k), info["features"][k]["shape"])
+                bar.update(len(index))
+        if not seen.all():
+            raise RecordingError(root / "data", f"frame 'index' column is not 0..{n - 1} ({int((~seen).sum())} missing)")
+        for arr in out.values():
+            arr.flush()
+        del out
+        (tmp / "_COMPLETE").write_text("ok\n")
+        shutil.rmtree(folder, ignore_errors=True)
+        tmp.rename(folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+class VideoFrames:
+    """The frames of one MP4, decoded a chunk of ``chunk_frames`` at a time on request and
+    kept in an LRU cache of at most ``max_chunks`` chunks (memory bounded by
+    ``chunk_frames * max_chunks`` frames, whatever the video's length).
+
+    Frame k is the one at pts-time k / fps. A container is opened per process, so the
+    object can be handed to DataLoader workers.
+    """
+
+    def __init__(self, path: str | Path, chunk_frames: int = 8, max_chunks: int = 16) -> None:
+        if chunk_frames < 1 or max_chunks < 1:
+            raise ConfigError(f"VideoFrames: chunk_frames and max_chunks must be >= 1, got {chunk_frames}, {max_chunks}")
+        self.path = Path(path)
+        self.chunk_frames = int(chunk_frames)
+        self.max_chunks = int(max_chunks)
+        self._chunks: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._container = None
+        self._pid = None
+        self.decoded = 0  # frames decoded so far (for accounting)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_container": None, "_pid": None, "_chunks": OrderedDict()}
+
+    def _open(self):
+        import av
+
+        if self._container is None or self._pid != os.getpid():
+            try:
+                self._container = av.open(str(self.path))
+            except (OSError, av.error.FFmpegError) as exc:
+                raise RecordingError(self.path, f"video unreadable ({exc})", stream="camera") from None
+            self._pid = os.getpid()
+            s = self._container.streams.video[0]
+            self._fps = float(s.average_rate or s.guessed_rate)
+        return self._container
+
+    def close(self) -> None:
+        if self._container is not None and self._pid == os.getpid():
+            self._container.close()
+        self._container = None
+        self._chunks.clear()
+
+    def _decode_chunk(self, c: int) -> np.ndarray:
+        import av
+
+        container = self._open()
+        s = container.streams.video[0]
+        first, last = c * self.chunk_frames, (c + 1) * self.chunk_frames
+        frames: dict[int, np.ndarray] = {}
+        try:
+            container.seek(int(first / self._fps / s.time_base), stream=s, backward=True, any_frame=False)
+            for fr in container.decode(s):
+                k = int(round(float(fr.pts * s.time_base) * self._fps))
+                if k >= last:
+                    break
+                if k >= first:
+                    frames[k] = fr.to_ndarray(format="rgb24")
+                    self.decoded += 1
+        except av.error.FFmpegError as exc:
+            raise RecordingError(self.path, f"video undecodable near frame {first} ({exc})", stream="camera") from None
+        if first not in frames:
+            raise RecordingError(self.path, f"video frame {first} missing", stream="camera")
+        n = max(frames) - first + 1
+        missing = [k for k in range(first, first + n) if k not in frames]
+        if missing:
+            raise RecordingError(self.path, f"video frames missing (first: {missing[0]})", stream="camera")
+        return np.stack([frames[k] for k in range(first, first + n)])
+
+    def frame(self, k: int) -> np.ndarray:
+        """Frame ``k`` as (H, W, 3) uint8 RGB (a view into the cached chunk: do not modify)."""
+        c, j = divmod(int(k), self.chunk_frames)
+        chunk = self._chunks.get(c)
+        if chunk is None:
+            chunk = self._decode_chunk(c)
+            self._chunks[c] = chunk
+            while len(self._chunks) > self.max_chunks:
+                self._chunks.popitem(last=False)
+        else:
+            self._chunks.move_to_end(c)
+        if j >= len(chunk):
+            raise RecordingError(self.path, f"video frame {k} missing (the video ends at {c * self.chunk_frames + len(chunk)})",
+                                 stream="camera")
+        return chunk[j]
 
 
 # =========================================================================== split
@@ -171,7 +295,7 @@ def split_episodes(episode_indices: Sequence[int], val_fraction: float = 0.2, se
 class FeatureCache:
     """Frozen visual-encoder features keyed by (episode_index, frame_index).
 
-    ``encoder`` maps a (B, 3, H, W) float32 batch (normalised images) to (B, D); it runs
+    ``encoder`` maps a (B, 3, H, W) float32 batch (the images as the loader gives them) to (B, D); it runs
     in ``torch.no_grad`` on ``device`` (default :func:`dexvitac_lib.device.torch_device`).
     Each frame is encoded once: later requests read the cache. ``path`` (optional) is a
     ``.pt`` file the cache is loaded from and saved to, tagged with ``name`` (change the
@@ -241,16 +365,25 @@ class LoaderConfig:
     """ChunkDataset settings.
 
     horizon: action chunk length H (frames). split: "train", "val" or "all".
-    val_fraction / seed: the episode-level split. normalize: apply meta/stats.json.
-    images: load the fisheye frames (False: skip decoding the video).
+    val_fraction / seed: the episode-level split. normalize: apply meta/stats.json
+    through :class:`~dexvitac_lib.dataset_normalize.Normalizer` (default off: the policy
+    normalises, see that module). images: load the fisheye frames (False: no decoding).
+    cache_dir: where the memory-mapped frame arrays are built (default
+    :func:`default_cache_dir`). video_chunk_frames / video_cache_chunks: frames decoded
+    per video seek, and how many such chunks each video keeps (the memory bound of the
+    images). progress: a tqdm bar while the frame arrays are built (first use only).
     """
 
     horizon: int = 50
     split: str = "train"
     val_fraction: float = 0.2
     seed: int = 0
-    normalize: bool = True
+    normalize: bool = False
     images: bool = True
+    cache_dir: str | None = None
+    video_chunk_frames: int = 8
+    video_cache_chunks: int = 16
+    progress: bool = True
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -259,10 +392,16 @@ class LoaderConfig:
             raise ConfigError(f"LoaderConfig: split must be train, val or all, got {self.split!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"LoaderConfig: val_fraction must lie in [0, 1), got {self.val_fraction}")
+        if self.video_chunk_frames < 1 or self.video_cache_chunks < 1:
+            raise ConfigError("LoaderConfig: video_chunk_frames and video_cache_chunks must be >= 1")
 
 
 class ChunkDataset(torch.utils.data.Dataset):
-    """torch Dataset of (observation at t, action chunk t..t+H-1, padding mask).
+    """torch Dataset of (observation at t, action chunk t..t+H-1, padding mask), streamed.
+
+    Non-video features are read from memory-mapped arrays (:func:`frame_arrays`, built
+    once); video frames are decoded on request a chunk at a time (:class:`VideoFrames`).
+    Nothing is loaded per episode up front, so memory does not grow with the dataset.
 
     Args:
         root: the export folder. config: :class:`LoaderConfig`. feature_cache: a
@@ -278,96 +417,126 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.features = self.info["features"]
         self.fps = self.info["fps"]
         self.stats = read_stats(self.root)
+        self.normalizer = Normalizer.from_stats({k: {s: v.tolist() for s, v in d.items()} for k, d in self.stats.items()})
         self.episodes = read_episodes(self.root)
         train, val = split_episodes([e["episode_index"] for e in self.episodes], cfg.val_fraction, cfg.seed)
         self.split_episodes = {"train": train, "val": val, "all": sorted(train + val)}[cfg.split]
-        frames = read_frames(self.root, self.info)
         self.video_keys = [k for k, f in self.features.items() if f["dtype"] == "video"]
         self.array_keys = [k for k, f in self.features.items() if f["dtype"] not in ("video", "image") and k not in FRAME_KEYS]
-        self._frames = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frames.items()}
-        self._norm = {k: self._normalize_array(k, frames[k]) for k in self.array_keys}
-        self._images: dict[str, Any] = {}
+        self._arrays = frame_arrays(self.root, self.info, cfg.cache_dir, cfg.progress)
+        # per episode, in dataset order: first and end global index, video file and first frame in it
+        eps = sorted(self.episodes, key=lambda e: e["dataset_from_index"])
+        self._ep_from = np.array([e["dataset_from_index"] for e in eps], np.int64)
+        self._ep_to = np.array([e["dataset_to_index"] for e in eps], np.int64)
+        self._videos: dict[str, dict[tuple[int, int], VideoFrames]] = {}
+        self._video_of: dict[str, list[tuple[tuple[int, int], int]]] = {}
         if cfg.images:
             for key in self.video_keys:
-                self._images[key] = torch.from_numpy(read_video_frames(self.root, self.info, self.episodes, key))
+                files = {}
+                where = []
+                for e in eps:
+                    f = (int(e[f"videos/{key}/chunk_index"]), int(e[f"videos/{key}/file_index"]))
+                    if f not in files:
+                        path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=f[0], file_index=f[1])
+                        if not path.exists():
+                            raise RecordingError(path, f"video of episode {e['episode_index']} missing", stream="camera")
+                        files[f] = VideoFrames(path, cfg.video_chunk_frames, cfg.video_cache_chunks)
+                    where.append((f, int(round(e[f"videos/{key}/from_timestamp"] * self.fps))))
+                self._videos[key], self._video_of[key] = files, where
         self.feature_cache = feature_cache
         bounds = {e["episode_index"]: (e["dataset_from_index"], e["dataset_to_index"]) for e in self.episodes}
-        self._end = np.zeros(self.info["total_frames"], np.int64)
-        for a, b in bounds.values():
-            self._end[a:b] = b
-        keep = [np.arange(*bounds[e]) for e in self.split_episodes]
-        self.indices = np.concatenate(keep) if keep else np.zeros(0, np.int64)
+        self._split_from = np.array([bounds[e][0] for e in self.split_episodes], np.int64)
+        self._split_cum = np.cumsum([0] + [bounds[e][1] - bounds[e][0] for e in self.split_episodes]).astype(np.int64)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # DataLoader workers get the paths, not the data: the memory maps are reopened there
+        return {**self.__dict__, "_arrays": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._arrays = frame_arrays(self.root, self.info, self.config.cache_dir, progress=False)
+
+    # ------------------------------------------------------------------ indexing
+    @property
+    def indices(self) -> np.ndarray:
+        """(len(self),) int64: the global frame index of every item (built on request)."""
+        parts = [np.arange(a, a + n) for a, n in zip(self._split_from, np.diff(self._split_cum))]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+    def _global(self, i: int) -> int:
+        j = int(np.searchsorted(self._split_cum, i, side="right")) - 1
+        return int(self._split_from[j] + (i - self._split_cum[j]))
+
+    def _episode_pos(self, g: int) -> int:
+        return int(np.searchsorted(self._ep_from, g, side="right")) - 1
+
+    def _image(self, key: str, g: int) -> np.ndarray:
+        """(H, W, 3) uint8 frame of global index ``g``."""
+        e = self._episode_pos(g)
+        f, first = self._video_of[key][e]
+        return self._videos[key][f].frame(first + g - int(self._ep_from[e]))
 
     # ------------------------------------------------------------------ normalisation
-    def _normalize_array(self, key: str, x: np.ndarray):
-        x = np.asarray(x, np.float32)
-        if self.config.normalize:
-            st = self.stats[key]
-            x = (x - st["mean"].astype(np.float32)) / (st["std"].astype(np.float32) + NORM_EPS)
-        return torch.from_numpy(np.ascontiguousarray(x, np.float32))
+    def _images01(self, key: str, idx) -> torch.Tensor:
+        img = torch.from_numpy(np.stack([self._image(key, int(g)) for g in idx])).permute(0, 3, 1, 2)
+        return img.to(torch.float32) / 255.0
 
     def image_tensor(self, key: str, idx) -> torch.Tensor:
-        """(B, 3, H, W) float32 images (normalised as configured) for global indices ``idx``."""
-        img = self._images[key][idx].permute(0, 3, 1, 2).to(torch.float32) / 255.0
-        if self.config.normalize:
-            st = self.stats[key]
-            mean = torch.as_tensor(st["mean"], dtype=torch.float32).reshape(1, 3, 1, 1)
-            std = torch.as_tensor(st["std"], dtype=torch.float32).reshape(1, 3, 1, 1)
-            img = (img - mean) / (std + NORM_EPS)
-        return img
+        """(B, 3, H, W) float32 images in [0, 1] (normalised if configured) for global indices ``idx``."""
+        img = self._images01(key, idx)
+        return self.normalizer.normalize_value(key, img) if self.config.normalize else img
 
     def unnormalize(self, key: str, x):
-        """Inverse of the normalisation of feature ``key`` (e.g. a predicted action chunk)."""
-        if not self.config.normalize:
-            return x
-        st = self.stats[key]
-        return x * (torch.as_tensor(st["std"], dtype=x.dtype) + NORM_EPS) + torch.as_tensor(st["mean"], dtype=x.dtype)
+        """Inverse of the configured normalisation of feature ``key`` (identity when off)."""
+        return self.normalizer.unnormalize(key, x) if self.config.normalize else x
 
     # ------------------------------------------------------------------ cache
     def warm_cache(self, batch_size: int | None = None) -> int:
         """Encode every frame of this split not in the feature cache yet; returns how many."""
-        if self.feature_cache is None or not self.video_keys:
+        if self.feature_cache is None or not self.video_keys or not self._videos:
             return 0
         key = self.video_keys[0]
-        ep, fr = self._frames["episode_index"].numpy(), self._frames["frame_index"].numpy()
-        todo = [int(i) for i in self.indices if (int(ep[i]), int(fr[i])) not in self.feature_cache]
+        ep, fr = self._arrays["episode_index"], self._arrays["frame_index"]
+        todo = [int(g) for g in self.indices if (int(ep[g]), int(fr[g])) not in self.feature_cache]
         step = batch_size or self.feature_cache.batch_size
         for s in range(0, len(todo), step):
             sel = todo[s:s + step]
-            self.feature_cache.encode([(int(ep[i]), int(fr[i])) for i in sel], self.image_tensor(key, sel))
+            self.feature_cache.encode([(int(ep[g]), int(fr[g])) for g in sel], self.image_tensor(key, sel))
         return len(todo)
 
     # ------------------------------------------------------------------ items
+    def _chunk(self, g: int) -> tuple[np.ndarray, np.ndarray]:
+        end = int(self._ep_to[self._episode_pos(g)])
+        steps = np.arange(g, g + self.config.horizon)
+        return np.minimum(steps, end - 1), steps >= end
+
     def raw(self, i: int) -> dict[str, np.ndarray]:
         """Item ``i`` in physical units, unnormalised (images (H, W, 3) uint8): for plots."""
-        g = int(self.indices[i])
-        chunk = np.minimum(np.arange(g, g + self.config.horizon), self._end[g] - 1)
-        out = {k: self._frames[k][g].numpy() for k in (*FRAME_KEYS, *self.array_keys)}
-        out["action"] = self._frames["action"][chunk].numpy()
-        out["action_is_pad"] = np.arange(g, g + self.config.horizon) >= self._end[g]
-        out.update({k: v[g].numpy() for k, v in self._images.items()})
+        g = self._global(i)
+        chunk, pad = self._chunk(g)
+        out = {k: np.array(self._arrays[k][g]) for k in (*FRAME_KEYS, *self.array_keys)}
+        out["action"] = np.array(self._arrays["action"][chunk])
+        out["action_is_pad"] = pad
+        out.update({k: np.array(self._image(k, g)) for k in self._videos})
         return out
 
     def __len__(self) -> int:
-        return int(self.indices.size)
+        return int(self._split_cum[-1])
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         if not -len(self) <= i < len(self):
             raise IndexError(i)
-        g = int(self.indices[i])
-        h = self.config.horizon
-        chunk = np.arange(g, g + h)
-        pad = chunk >= self._end[g]
-        chunk = np.minimum(chunk, self._end[g] - 1)
-        item: dict[str, Any] = {k: self._frames[k][g] for k in FRAME_KEYS}
+        g = self._global(i % len(self))
+        chunk, pad = self._chunk(g)
+        item: dict[str, Any] = {k: torch.as_tensor(np.array(self._arrays[k][g])) for k in FRAME_KEYS}
         for k in self.array_keys:
-            item[k] = self._norm[k][chunk] if k == "action" else self._norm[k][g]
+            item[k] = torch.from_numpy(np.array(self._arrays[k][chunk] if k == "action" else self._arrays[k][g], np.float32))
         item["action_is_pad"] = torch.from_numpy(pad)
-        for key in self._images:
+        for key in self._videos:
             if self.feature_cache is not None:
                 ek = (int(item["episode_index"]), int(item["frame_index"]))
                 image = None if ek in self.feature_cache else self.image_tensor(key, [g])[0]
                 item[f"{key}.features"] = self.feature_cache.get(ek, image)
             else:
-                item[key] = self.image_tensor(key, [g])[0]
-        return item
+                item[key] = self._images01(key, [g])[0]
+        return self.normalizer.normalize(item) if self.config.normalize else item

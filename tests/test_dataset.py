@@ -81,7 +81,7 @@ def test_layout_and_metadata_follow_v30(exported):
 def test_every_registry_robot_exports_and_loads(robot, tmp_path):
     """One episode per robot of the registry: the hand columns and the action width come
     from the robot's definition (the Allegro hands have 16 actuators, the Inspire 6)."""
-    proc = make_processed(tmp_path, episodes=1, duration_s=0.6, seed=1, robot=robot)
+    proc = make_processed(tmp_path, episodes=1, duration_s=1.2, seed=1, robot=robot)
     ds = tmp_path / "dataset"
     info = dx.export_lerobot(proc, ds)
     hand = list(hand_columns(robot))
@@ -98,7 +98,7 @@ def test_every_registry_robot_exports_and_loads(robot, tmp_path):
 
 
 def test_export_refuses_a_table_lacking_the_robots_columns(tmp_path):
-    proc = make_processed(tmp_path, episodes=1, duration_s=0.6, seed=1, robot="inspire_xarm6")
+    proc = make_processed(tmp_path, episodes=1, duration_s=1.2, seed=1, robot="inspire_xarm6")
     pointer = json.loads((proc / dx.POINTER_FILE).read_text())
     (proc / dx.POINTER_FILE).write_text(json.dumps({**pointer, "robot": "allegro_xarm6"}))
     with pytest.raises(RecordingError, match="lacks columns.*allegro_xarm6"):
@@ -133,7 +133,7 @@ def test_round_trip_equals_input(exported):
         assert np.allclose(fr.glove[ok], stretch_spread(ep["glove"].fields["ergonomics"][gi]))
         # images: within video codec tolerance of the recorded JPEG frames
         src = np.stack([bag.decode_jpeg(bytes(j)) for j in fr.jpeg]).astype(np.float32)
-        got = loader._images[dx.IMAGE_KEY][sl].numpy().astype(np.float32)
+        got = np.stack([loader.raw(i)[dx.IMAGE_KEY] for i in range(sl.start, sl.stop)]).astype(np.float32)
         assert got.shape == src.shape
         assert np.abs(got - src).mean() < 6.0, np.abs(got - src).mean()
         start += len(fr)
@@ -193,8 +193,10 @@ def test_split_is_episode_level_and_seeded(exported):
     va_eps = {int(va[i]["episode_index"]) for i in range(len(va))}
     assert tr_eps and va_eps and not tr_eps & va_eps and len(tr) + len(va) == dl.read_info(ds)["total_frames"]
     # an action chunk never crosses into another episode
+    end = {e["episode_index"]: e["dataset_to_index"] for e in dl.read_episodes(ds)}
     for i in range(len(va)):
-        assert va[i]["action_is_pad"].sum() == max(0, 4 - (va._end[va.indices[i]] - va.indices[i]))
+        g, e = int(va[i]["index"]), int(va[i]["episode_index"])
+        assert va[i]["action_is_pad"].sum() == max(0, 4 - (end[e] - g))
 
 
 class CountingEncoder(torch.nn.Module):
@@ -241,7 +243,7 @@ def _copy(proc: Path, tmp_path: Path) -> Path:
     dst = tmp_path / "copy"
     shutil.copytree(proc.parent, dst, symlinks=True)
     p = dst / proc.name
-    (p / dx.POINTER_FILE).write_text(json.dumps({"session_dir": "../session"}))
+    (p / dx.POINTER_FILE).write_text(json.dumps({"session_dir": "../session", "robot": "inspire_xarm6"}))
     return p
 
 
