@@ -97,8 +97,8 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
         from .session import demos_per_hour
 
         expect_new_folder(args.out)
-        collect_session = None if args.synthetic else _sim_collect()
-        if collect_session is not None:
+        if not args.synthetic:
+            collect_session = _sim_collect()
             kw = {} if args.duration is None else {"duration_s": args.duration}
             if args.camera_size:
                 kw["camera_size"] = tuple(args.camera_size)
@@ -112,8 +112,6 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
         else:
             from .record import collect_synthetic
 
-            if not args.synthetic:
-                print("simulated rig not available yet: recording synthetic episodes", file=sys.stderr)
             kw = {} if args.duration is None else {"duration_s": args.duration}
             session = collect_synthetic(args.task, args.episodes, args.seed, args.out, **kw)
         rate = demos_per_hour(session)["overall"]
@@ -293,13 +291,9 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
 
 
 def _sim_collect():
-    """``sim.collect.collect_session`` if the simulated rig is installed, else None."""
-    try:
-        from .sim.collect import collect_session
-    except ModuleNotFoundError as exc:
-        if exc.name in ("dexvitac_lib.sim.collect", "dexvitac_lib.sim"):
-            return None
-        raise
+    """``sim.collect.collect_session`` (imported here: the simulator is heavy)."""
+    from .sim.collect import collect_session
+
     return collect_session
 
 

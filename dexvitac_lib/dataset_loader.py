@@ -40,7 +40,7 @@ import pyarrow.parquet as pq
 import torch
 import torch.utils.data
 
-from .dataset_export import IMAGE_KEY, INFO_PATH, STATS_PATH, VIDEO_PATH, check_complete
+from .dataset_export import INFO_PATH, STATS_PATH, VIDEO_PATH, check_complete
 from .dataset_normalize import NORM_EPS, Normalizer  # noqa: F401 - NORM_EPS re-exported
 from .errors import ConfigError, RecordingError
 

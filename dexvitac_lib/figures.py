@@ -119,13 +119,16 @@ def pose_trajectory(episode: Episode):
     pose = episode["pose"]
     p = np.asarray(pose.fields["position"], dtype=float)
     conf = np.asarray(pose.fields["confidence"], dtype=float)
-    fig = plt.figure(figsize=(4.5, 4))
+    fig = plt.figure(figsize=(5.2, 4))
     ax = fig.add_subplot(projection="3d")
     sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=conf, cmap="RdYlGn", vmin=0, vmax=3, s=2)
     ax.set_xlabel("x right (m)")
     ax.set_ylabel("y up (m)")
     ax.set_zlabel("z back (m)")
-    fig.colorbar(sc, ax=ax, shrink=0.6, label="confidence")
+    ax.tick_params(labelsize=7)
+    # the colour bar sits clear of the z axis' tick labels and label (pad in axes fractions)
+    cb = fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.16, ticks=[0, 1, 2, 3])
+    cb.set_label("T265 confidence (0 failed .. 3 high)", fontsize=8)
     return fig
 
 
@@ -207,23 +210,25 @@ def matching_window(episode: Episode, aligned, window_s: tuple[float, float] = (
     return fig
 
 
-def error_histograms(errors_ms: dict[str, dict[str, np.ndarray]], half_period_ms: float = 1e3 / 120):
-    """Signed alignment error (true time of the match - true time of the anchor, ms) per
-    stream, one histogram per method: ``errors_ms[method][stream] -> (N,) ms``."""
+def error_histograms(errors_ms: dict[str, dict[str, np.ndarray]], band_ms: float = 1e3 / 120):
+    """Signed alignment error per stream, one histogram per method: ``errors_ms[method][stream]
+    -> (N,) ms``, error = true time of the matched sample - true time of the anchor (< 0: the
+    sample was taken before the tactile frame). The grey band is +/- ``band_ms``: 8.33 ms,
+    half a tactile-frame (anchor) period - the paper's target - which is one glove period."""
     plt = _plt()
     streams = ("camera", "glove", "pose")
-    fig, axes = plt.subplots(1, 3, figsize=(10, 2.6), sharey=False)
+    fig, axes = plt.subplots(1, 3, figsize=(10, 2.8), sharey=False)
     for ax, s in zip(axes, streams):
         for method, per_stream in errors_ms.items():
             e = np.asarray(per_stream.get(s, []), dtype=float)
             e = e[np.isfinite(e)]
             if e.size:
-                ax.hist(e, bins=60, range=(-70, 70), histtype="step", lw=1.2, label=method)
-        ax.axvspan(-half_period_ms, half_period_ms, color="0.9", zorder=-1)
+                ax.hist(e, bins=70, range=(-70, 70), histtype="step", lw=1.2, label=method)
+        ax.axvspan(-band_ms, band_ms, color="0.9", zorder=-1, label=f"\u00b1{band_ms:.2f} ms (half anchor period)")
         ax.set_title(s, fontsize=9)
-        ax.set_xlabel("error (ms)")
+        ax.set_xlabel("t(match) \u2212 t(anchor), true times (ms)", fontsize=8)
     axes[0].set_ylabel("matches")
-    axes[-1].legend(fontsize=7)
+    axes[-1].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
 
@@ -263,17 +268,40 @@ def baseline_tracking(raw: np.ndarray, baseline: np.ndarray, eps: np.ndarray, ta
     return fig
 
 
-def epsilon_sweep(k_sigma: Sequence[float], ghost_fpr: Sequence[float], recall: Sequence[float]):
-    """Ghost-touch false-positive rate and contact recall against eps (in noise sigmas)."""
+def epsilon_sweep(k_sigma: Sequence[float], ghost_fpr: Sequence[float],
+                  recall: Sequence[float] | dict[str, Sequence[float]], n_free: int | None = None,
+                  chosen: float | None = None):
+    """Ghost-touch false-positive rate (left, log scale) and contact recall (right) against
+    eps in noise sigmas: the trade-off in choosing eps.
+
+    recall: one curve, or label -> curve (e.g. light and firm contacts). n_free: the number
+    of force-free readings the rate is over; a rate of exactly 0 (no ghost touch at all) is
+    drawn as an open marker at half of one reading in n_free (1e-6 without n_free), since a
+    log axis has no 0. chosen: the eps in use, marked with a dotted line.
+    """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(4.5, 2.8))
-    ax.semilogy(k_sigma, np.maximum(ghost_fpr, 1e-6), "o-", label="ghost-touch FPR")
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    fpr = np.asarray(ghost_fpr, float)
+    k = np.asarray(k_sigma, float)
+    floor = 0.5 / n_free if n_free else 1e-6
+    ax.semilogy(k, np.maximum(fpr, floor), "o-", color="tab:blue", label="ghost-touch FPR")
+    zero = fpr <= 0
+    if zero.any():
+        ax.plot(k[zero], np.full(zero.sum(), floor), "o", mfc="white", color="tab:blue",
+                label="FPR = 0 (drawn at the floor)")
     ax.set_xlabel("eps (noise sigmas)")
-    ax.set_ylabel("false-positive rate")
+    ax.set_ylabel("false-positive rate", color="tab:blue")
     ax2 = ax.twinx()
-    ax2.plot(k_sigma, recall, "s-", color="tab:green", label="contact recall")
+    curves = recall if isinstance(recall, dict) else {"contact recall": recall}
+    for (label, r), m, c in zip(curves.items(), ("s-", "^-", "d-"), ("tab:green", "tab:orange", "tab:red")):
+        ax2.plot(k, r, m, color=c, label=label)
     ax2.set_ylabel("recall")
     ax2.set_ylim(0, 1.05)
-    fig.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
+    if chosen is not None:
+        ax.axvline(chosen, color="0.5", ls=":", lw=1)
+        ax.text(chosen, ax.get_ylim()[1], f" default {chosen:g}", fontsize=7, va="top", color="0.4")
+    handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    labels = ax.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
+    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=2, frameon=False)
+    fig.tight_layout(rect=(0, 0.17, 1, 1))
     return fig

@@ -3,8 +3,8 @@
 :func:`check_episode` inspects one :class:`~dexvitac_lib.streams.Episode` and returns a
 :class:`EpisodeQuality` with ``passed`` and ``reasons`` (failures, each a sentence naming
 the stream) plus ``warnings`` (noted, not failing) and ``stats`` (the numbers behind
-them). :func:`check_session` gates every episode of a session and writes
-``quality_report.json``; failing episodes are listed with their reasons, never dropped
+them). :func:`~dexvitac_lib.sync.align_session` gates every episode of a session (its
+``session_report.json``); failing episodes are listed with their reasons, never dropped
 silently, and :func:`training_episodes` is what a training export may use.
 
 Checks, per stream (``host_ns`` stamps in bag order):
@@ -23,7 +23,6 @@ Checks, per stream (``host_ns`` stamps in bag order):
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,8 +31,6 @@ import numpy as np
 
 from .errors import ConfigError
 from .streams import ADC_MAX, FORCE_RANGE_N, STREAM_NAMES, STREAMS, TACTILE_FRAME_HZ, Episode
-
-QUALITY_REPORT_FILE = "quality_report.json"
 
 
 @dataclass(frozen=True)
@@ -270,36 +267,9 @@ def check_episode(episode: Episode, config: QualityConfig | None = None, name: s
     return EpisodeQuality(label, not fail, fail, warn, stats)
 
 
-def check_session(session_dir: str | Path, config: QualityConfig | None = None, out_dir: str | Path | None = None,
-                  progress: bool = False) -> dict[str, Any]:
-    """Gate every episode of a session; unreadable episodes fail with the read error.
-
-    Writes ``quality_report.json`` into ``out_dir`` when given. Returns
-    ``{"episodes": [EpisodeQuality dicts], "failed": {id: reasons}, "passed": [ids]}``.
-    """
-    from tqdm.auto import tqdm
-
-    from . import session as session_mod
-
-    sess = session_mod.load_session(session_dir)
-    rows = []
-    for rec, ep in tqdm(session_mod.iter_episodes(sess), total=len(sess.episodes), desc="quality",
-                        disable=not progress):
-        if isinstance(ep, Exception):
-            rows.append(EpisodeQuality(rec.episode_id, False, [f"unreadable: {ep}"]).to_dict())
-        else:
-            rows.append(check_episode(ep, config, rec.episode_id).to_dict())
-    report = {"episodes": rows, "passed": [r["episode"] for r in rows if r["passed"]],
-              "failed": {r["episode"]: r["reasons"] for r in rows if not r["passed"]}}
-    if out_dir is not None:
-        Path(out_dir).mkdir(parents=True, exist_ok=True)
-        (Path(out_dir) / QUALITY_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True))
-    return report
-
-
 def training_episodes(report: dict[str, Any]) -> list[str]:
-    """Episode ids a training export may use: those that passed (from :func:`check_session`
-    or :func:`~dexvitac_lib.sync.align_session`'s report)."""
+    """Episode ids a training export may use: those that passed (from
+    :func:`~dexvitac_lib.sync.align_session`'s report)."""
     if "training_episodes" in report:
         return list(report["training_episodes"])
     return list(report["passed"])

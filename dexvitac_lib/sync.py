@@ -41,7 +41,7 @@ camera ~45, pose ~4 ms, each with a per-episode spread): |error| of the worst ep
 p95, paper -> offset (pooled): camera 60 -> 15 ms (mean 42 -> 4.7 ms), glove 17 -> 18 ms
 (its latency is not observable in the simulated signals: the estimate is rejected, so a
 calibrated ``SyncConfig.latency_ns`` is the remedy), pose 5 -> 5 ms; see
-:func:`evaluate_methods` and tests/test_sync.py.
+tests/test_sync.py.
 
 Both are vectorised (``numpy.searchsorted``; no Python loop per sample).
 
@@ -892,51 +892,3 @@ def synthetic_episode(duration_s: float = 20.0, seed: int = 0, *, latency_ms: di
         tactile_truth = {}
     truth = pd.concat(rows, ignore_index=True)
     return Episode(path=f"synthetic_{seed}", streams=streams), truth, tactile_truth
-
-
-# --------------------------------------------------------------------------- evaluation
-def evaluate_methods(bag_dirs: list[str | Path], config: SyncConfig | None = None, pool: bool = True) -> pd.DataFrame:
-    """Alignment error against ground truth, per episode, stream and method.
-
-    Methods: ``paper``; ``offset`` (per-episode latency estimates); with ``pool``, also
-    ``offset_pooled`` (the session medians of the accepted estimates, as
-    :func:`align_session` uses them). Episodes without ``truth.parquet`` are skipped.
-
-    Returns:
-        DataFrame with columns episode, method, stream, matched, unmatched, mean_ms,
-        p95_ms, max_ms, offset_ms (one row per episode x method x matched stream).
-    """
-    from dataclasses import replace
-
-    from . import bag, truth as truth_mod
-
-    config = config or SyncConfig()
-    loaded = []
-    for d in bag_dirs:
-        tr = truth_mod.read_truth(d)
-        if tr is not None:
-            loaded.append((Path(d).name, bag.read_episode(d), tr))
-    rows: list[dict[str, Any]] = []
-    diags = []
-
-    def add(name, res):
-        for s in MATCHED:
-            st = res.report["streams"][s]
-            e = st.get("abs_error_ms") or {}
-            rows.append({"episode": name, "method": res.method, "stream": s, "matched": st["matched"],
-                         "unmatched": st["unmatched"], "mean_ms": e.get("mean"), "p95_ms": e.get("p95"),
-                         "max_ms": e.get("max"), "offset_ms": res.offsets_ns.get(s, 0) / 1e6})
-
-    for name, ep, tr in loaded:
-        add(name, align_paper(ep, config, tr))
-        res = align_offset(ep, config, tr)
-        add(name, res)
-        diags.append(res.report.get("latency", {}))
-    if pool and loaded:
-        pooled = pool_latencies(diags, config.latency_pairs)
-        cfg = replace(config, latency_ns={**pooled, **config.latency_ns})
-        for name, ep, tr in loaded:
-            res = align_offset(ep, cfg, tr)
-            res.method = "offset_pooled"
-            add(name, res)
-    return pd.DataFrame(rows)
