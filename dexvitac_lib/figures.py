@@ -217,7 +217,7 @@ def error_histograms(errors_ms: dict[str, dict[str, np.ndarray]], band_ms: float
     half a tactile-frame (anchor) period - the paper's target - which is one glove period."""
     plt = _plt()
     streams = ("camera", "glove", "pose")
-    fig, axes = plt.subplots(1, 3, figsize=(10, 2.8), sharey=False)
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3.0), sharey=False)
     for ax, s in zip(axes, streams):
         for method, per_stream in errors_ms.items():
             e = np.asarray(per_stream.get(s, []), dtype=float)
@@ -228,8 +228,9 @@ def error_histograms(errors_ms: dict[str, dict[str, np.ndarray]], band_ms: float
         ax.set_title(s, fontsize=9)
         ax.set_xlabel("t(match) \u2212 t(anchor), true times (ms)", fontsize=8)
     axes[0].set_ylabel("matches")
-    axes[-1].legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="upper center", ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))  # the legend above the panels, clear of the bars
     return fig
 
 
@@ -303,5 +304,5 @@ def epsilon_sweep(k_sigma: Sequence[float], ghost_fpr: Sequence[float],
     handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
     labels = ax.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
     fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=2, frameon=False)
-    fig.tight_layout(rect=(0, 0.17, 1, 1))
+    fig.tight_layout(rect=(0, 0.11, 1, 1))
     return fig

@@ -54,7 +54,7 @@ def test_lerobot_loads_our_export(dataset):
         assert item["task"] == "pipetting"
         img = item[dx.IMAGE_KEY].numpy()  # (3, H, W) float in [0, 1]
         assert img.shape == (3, 48, 64)
-        assert np.abs(img * 255 - ours._images[dx.IMAGE_KEY][i].permute(2, 0, 1).numpy()).mean() < 2.0
+        assert np.abs(img - mine[dx.IMAGE_KEY].numpy()).mean() * 255 < 2.0  # ours: raw, also in [0, 1]
 
 
 def test_lerobot_action_chunks_match_ours(dataset):

@@ -121,23 +121,24 @@ def embodiments(tables: Mapping[str, pd.DataFrame], base_offsets: Mapping[str, n
         ls = ("-", "--", ":", "-.")[k % 4]  # robots sharing an arm draw the same path
         t = (df["t_anchor_ns"].to_numpy(np.int64) - int(df["t_anchor_ns"].iloc[0])) / 1e9
         ee = df[["ee_x", "ee_y", "ee_z"]].to_numpy() + (0 if base_offsets is None else base_offsets[name])
-        axes[0].plot(ee[:, 0], ee[:, 2], lw=1.2, ls=ls, label=name)
+        arm = [c for c in df.columns if c.startswith("arm_j")]
+        hand = [c for c in df.columns if c.startswith("hand_")]
+        # one legend entry per robot, with its channel counts (the panels draw every channel)
+        axes[0].plot(ee[:, 0], ee[:, 2], lw=1.2, ls=ls, label=f"{name}: {len(arm)} arm joints, {len(hand)} hand actuators")
         color = axes[0].lines[-1].get_color()
-        for ax, prefix, what in ((axes[1], "arm_j", "joints"), (axes[2], "hand_", "actuators")):
-            cols = [c for c in df.columns if c.startswith(prefix)]
-            lines = ax.plot(t, df[cols].to_numpy(), lw=0.8, ls=ls, color=color)
-            lines[0].set_label(f"{name}: {len(cols)} {what}")  # one entry per robot, with its channel count
+        axes[1].plot(t, df[arm].to_numpy(), lw=0.8, ls=ls, color=color)
+        axes[2].plot(t, df[hand].to_numpy(), lw=0.8, ls=ls, color=color)
     axes[0].set_xlabel("x (m)")
     axes[0].set_ylabel("z (m)")
     axes[0].set_title("flange path" + (" (world)" if base_offsets is not None else " (arm base)"), fontsize=8)
     axes[0].set_aspect("equal", adjustable="datalim")
-    axes[0].legend(fontsize=6)
     axes[1].set_title("arm joints (rad)", fontsize=8)
-    axes[2].set_title("hand actuators (rad), every channel of each hand", fontsize=8)
+    axes[2].set_title("hand actuators, all channels (rad)", fontsize=8)
     for ax in axes[1:]:
         ax.set_xlabel("time (s)")
-        ax.legend(fontsize=6, loc="best")
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     return fig
 
 

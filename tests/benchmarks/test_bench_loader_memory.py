@@ -7,9 +7,10 @@ to an existing export, else it is processed into out/bench_loader/, which a reru
 and that dataset tiled 4x (episodes repeated, the video remuxed without re-encoding).
 Each (loader, size) runs in a fresh process that builds a ChunkDataset (horizon 50,
 images, raw values) and reads ITEMS random items; it prints the build time, items/s and
-the peak resident memory above the process's baseline after imports: all of it
-(ru_maxrss; memory-mapped pages read count here too) and the anonymous part alone
-(RssAnon sampled every 5 ms: what cannot be given back to the page cache).
+the peak resident memory above the process's baseline after imports, sampled every 5 ms:
+all of it (VmRSS; memory-mapped pages read count here too) and the anonymous part alone
+(RssAnon: what cannot be given back to the page cache). Old and new alternate, REPEATS
+times, on a shared machine: the best rate and the largest memory of the repeats are shown.
 
 "Old" is the loader as it was before streaming (DEXVITAC_BENCH_OLD_REF, default commit
 5a11f9a), extracted with ``git archive`` into a temporary folder and imported from there.
@@ -32,25 +33,25 @@ ITEMS = 2000
 SCALES = (1, 4)
 
 _MEASURE = r"""
-import json, random, resource, sys, threading, time
-from pathlib import Path
+import json, random, sys, threading, time
 
-def rss_anon_kb():
+def status_kb():
+    out = {}
     for line in open("/proc/self/status"):
-        if line.startswith("RssAnon:"):
-            return int(line.split()[1])
-    return 0
+        if line.startswith(("VmRSS:", "RssAnon:")):
+            out[line.split(":")[0]] = int(line.split()[1])
+    return out
 
 import torch
 from dexvitac_lib import dataset_loader as dl
 torch.set_num_threads(1)
-base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-base_anon = rss_anon_kb()
-peak = [base_anon]
+base = status_kb()
+peak = dict(base)
 stop = False
 def sample():
     while not stop:
-        peak[0] = max(peak[0], rss_anon_kb())
+        for k, v in status_kb().items():
+            peak[k] = max(peak[k], v)
         time.sleep(0.005)
 threading.Thread(target=sample, daemon=True).start()
 root, items, cache = sys.argv[1], int(sys.argv[2]), sys.argv[3]
@@ -66,10 +67,14 @@ for i in order:
     ds[i]
 rate = len(order) / (time.perf_counter() - t0)
 stop = True
+time.sleep(0.02)
+for k, v in status_kb().items():
+    peak[k] = max(peak[k], v)
 print(json.dumps({"frames": len(ds), "build_s": build, "items_per_s": rate,
-                  "peak_rss_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss) / 1024,
-                  "peak_anon_mb": (max(peak[0], rss_anon_kb()) - base_anon) / 1024}))
+                  "peak_rss_mb": (peak["VmRSS"] - base["VmRSS"]) / 1024,
+                  "peak_anon_mb": (peak["RssAnon"] - base["RssAnon"]) / 1024}))
 """
+REPEATS = 2  # alternating old / new; the best rate and the largest memory are reported (a shared machine)
 
 
 def _dataset(tmp: Path) -> Path:
@@ -156,11 +161,16 @@ def test_bench_loader_memory_old_vs_new(tmp_path):
     subprocess.run(["tar", "-x", "-C", str(old)], input=archive.stdout, check=True)
     rows = []
     for scale, root in sets.items():
-        for name, path in (("old", old), ("new", REPO)):
-            cache = tmp_path / f"cache_{scale}"
-            r = _measure(path, root, cache)
-            if name == "new":  # second start: the memory-mapped arrays are already built
-                r["rebuild_s"] = _measure(path, root, cache)["build_s"]
+        cache = tmp_path / f"cache_{scale}"
+        runs: dict[str, list[dict]] = {"old": [], "new": []}
+        for _ in range(REPEATS):
+            for name, path in (("old", old), ("new", REPO)):
+                runs[name].append(_measure(path, root, cache))  # new: the first run builds the arrays
+        for name, rs in runs.items():
+            r = {"frames": rs[0]["frames"], "build_s": rs[0]["build_s"], "items_per_s": max(x["items_per_s"] for x in rs),
+                 "peak_rss_mb": max(x["peak_rss_mb"] for x in rs), "peak_anon_mb": max(x["peak_anon_mb"] for x in rs)}
+            if name == "new":
+                r["rebuild_s"] = min(x["build_s"] for x in rs[1:])
             rows.append((name, scale, r))
     print(f"\nloader, horizon 50, images, {ITEMS} random items, one process per row (peaks above the baseline after imports)")
     print(f"{'loader':6s} {'size':>4s} {'frames':>7s} {'build s':>8s} {'2nd build s':>11s} {'items/s':>8s} "
