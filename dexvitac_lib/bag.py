@@ -35,8 +35,11 @@ Reading
 from __future__ import annotations
 
 import functools
+import hashlib
 import logging
 import mmap
+import os
+import stat
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -439,6 +442,32 @@ class _RawBag:
     topics: dict[str, _Topic]
     types_by_topic: dict[str, str]
     recovery: list[str] = field(default_factory=list)
+    mismatches: list[str] = field(default_factory=list)  # "truncated: ..." / "index mismatch: ..."
+    counts: dict[str, int] = field(default_factory=dict)  # every topic's messages in the files
+
+
+def regular_file_problem(path: str | Path) -> str | None:
+    """Why ``path`` is not a regular, readable file (checked without opening it, so a
+    FIFO never blocks and a device is never read), or None when it is one."""
+    path = Path(path)
+    try:
+        st = os.stat(path)  # follows symlinks: a link to a regular file is fine
+    except FileNotFoundError:
+        return "is a dangling symlink" if path.is_symlink() else "does not exist"
+    except OSError as exc:
+        return f"cannot be examined ({exc.strerror or exc})"
+    mode = st.st_mode
+    if stat.S_ISDIR(mode):
+        return "is a directory, not a file"
+    if stat.S_ISFIFO(mode):
+        return "is a named pipe (FIFO), not a regular file"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "is a device file, not a regular file"
+    if not stat.S_ISREG(mode):
+        return "is not a regular file"
+    if not os.access(path, os.R_OK):
+        return "is not readable (permission denied)"
+    return None
 
 
 def _storage_files(path: Path) -> tuple[list[Path], list[Path]]:
@@ -446,7 +475,7 @@ def _storage_files(path: Path) -> tuple[list[Path], list[Path]]:
 
 
 def _read_rosbags(path: Path, wanted: set[str] | None) -> _RawBag:
-    """Read with rosbags (a directory with metadata.yaml, or a bare .db3 / .mcap file)."""
+    """Read with rosbags (a sqlite3 bag directory with metadata.yaml, or a bare .db3 file)."""
     topics: dict[str, _Topic] = {}
     with Reader(path) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
@@ -459,16 +488,17 @@ def _read_rosbags(path: Path, wanted: set[str] | None) -> _RawBag:
                 td.log_ns.append(t)
                 td.raw.append(data)
     if path.is_dir():
-        mcaps, db3s = _storage_files(path)
-        files = [f.name for f in (db3s or mcaps)]
+        files = [f.name for f in _storage_files(path)[1]]
     else:
-        db3s, files = [path] if path.suffix == ".db3" else [], [path.name]
-    return _RawBag("sqlite3" if db3s else "mcap", files, topics, types)
+        files = [path.name]
+    return _RawBag("sqlite3", files, topics, types)
 
 
 _MAGIC = b"\x89MCAP0\r\n"
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_CHUNK_INDEX, _OP_STATISTICS, _OP_DATA_END = 0x08, 0x0B, 0x0F
 _MAX_OP = 0x0F
+_FOOTER_BYTES = 9 + 20  # opcode + length + summary_start, summary_offset_start, summary_crc
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 
 
@@ -496,12 +526,28 @@ def _string(buf, pos: int) -> tuple[str, int]:
     return bytes(buf[pos + 4 : end]).decode(), end
 
 
-class _McapScan:
-    """A forgiving linear scan of one MCAP file: keeps every complete, valid chunk.
+@dataclass
+class _ChunkSeen:
+    """A chunk as read: its byte offset, the time range its header declares and the
+    log-time range and count of the messages it actually holds."""
 
-    Used when a bag cannot be opened normally (killed recorder, truncated or damaged
-    file). Schemas and channels are also taken from the summary section when present, so
-    a dropped chunk does not take the channel definitions of later chunks with it.
+    offset: int
+    declared: tuple[int, int]
+    held: tuple[int, int] | None
+    messages: int
+
+
+class _McapScan:
+    """A linear scan of one MCAP file, the reader of every MCAP bag: keeps every
+    complete, valid chunk, and checks the file's own summary against what it holds.
+
+    The summary section (located through the footer) gives the chunk index and the
+    message statistics; the scan then reads every record from the start. Where the
+    record framing is damaged it resynchronises on the next chunk, from the chunk index
+    when there is one, else by searching for the next record that parses as a valid
+    chunk (CRC-checked), and reports the bytes it skipped. A byte-identical copy of a
+    chunk is read once. Damage goes into ``problems`` (the episode counts as recovered);
+    summary/index disagreements with the data into ``mismatches``.
     """
 
     def __init__(self, file: Path):
@@ -510,10 +556,15 @@ class _McapScan:
         self.channels: dict[int, tuple[str, str]] = {}  # id -> (topic, schema name)
         self.messages: list[tuple[int, int, bytes]] = []  # (channel, log_ns, data)
         self.problems: list[str] = []
+        self.mismatches: list[str] = []
         self.complete = False
+        self.chunks: list[_ChunkSeen] = []
+        self.index: dict[int, tuple[int, int, int]] = {}  # chunk offset -> (length, start_t, end_t)
+        self.stats: dict[int, int] | None = None  # channel id -> message count (summary statistics)
+        self.unverified = 0  # chunks without a CRC
 
     def _records(self, buf, start: int, end: int, out: list):
-        """Parse schema/channel/message records of buf[start:end] into ``out`` (raises on damage)."""
+        """Parse the records of buf[start:end] into ``out`` (raises on damage)."""
         pos = start
         while pos < end:
             if pos + 9 > end:
@@ -541,6 +592,17 @@ class _McapScan:
                 out.append(("c", cid, sid, topic))
             elif op == _OP_CHUNK:
                 out.append(("chunk", body, pos))
+            elif op == _OP_CHUNK_INDEX:
+                start_t, end_t, offset, length = struct.unpack_from("<QQQQ", buf, body)
+                out.append(("cidx", offset, length, start_t, end_t))
+            elif op == _OP_STATISTICS:
+                (total,) = _U64.unpack_from(buf, body)
+                (nbytes,) = _U32.unpack_from(buf, body + 42)
+                counts = {}
+                for p in range(body + 46, body + 46 + nbytes, 10):
+                    (cid,) = _U16.unpack_from(buf, p)
+                    counts[cid] = _U64.unpack_from(buf, p + 2)[0]
+                out.append(("stats", total, counts))
             elif op in (_OP_DATA_END, _OP_FOOTER):
                 out.append(("end", op))
                 return pos
@@ -569,75 +631,204 @@ class _McapScan:
             raise ValueError("chunk fails its CRC check (data corrupted)")
         items: list = []
         self._records(data, 0, size, items)
-        return items
+        return [("crc", bool(crc)), ("times", start_t, end_t)] + items
 
     def run(self) -> "_McapScan":
-        with self.file.open("rb") as fh:
-            size = self.file.stat().st_size
-            if size == 0:
-                self.problems.append(f"{self.file.name} is empty (0 bytes)")
-                return self
-            with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-                buf = memoryview(mm)
-                try:
-                    self._scan(buf, size)
-                finally:
-                    buf.release()
+        size = self.file.stat().st_size
+        if size == 0:
+            self.problems.append(f"{self.file.name} is empty (0 bytes)")
+            return self
+        with self.file.open("rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            buf = memoryview(mm)
+            try:
+                self._summary(buf, size)
+                self._scan(buf, mm, size)
+            finally:
+                buf.release()
+        if self.complete or self.index:
+            self._cross_check()
         return self
 
-    def _scan(self, buf, size: int) -> None:
+    def _summary(self, buf, size: int) -> None:
+        """Chunk index, statistics and definitions from the summary section, if the
+        footer locates one (a damaged summary is noted and ignored)."""
+        at = size - 8 - _FOOTER_BYTES
+        if size < 16 + _FOOTER_BYTES or bytes(buf[size - 8 :]) != _MAGIC or buf[at] != _OP_FOOTER:
+            return
+        (start,) = _U64.unpack_from(buf, at + 9)
+        if start == 0:
+            return
+        items: list = []
+        try:
+            if not 8 <= start < at:
+                raise ValueError(f"footer points to byte {start}")
+            self._records(buf, start, at, items)
+        except (ValueError, struct.error, UnicodeDecodeError) as exc:
+            self.mismatches.append(f"index mismatch: {self.file.name}: summary section unreadable ({exc}); not used")
+            return
+        for it in items:
+            if it[0] == "cidx":
+                self.index[it[1]] = (it[2], it[3], it[4])
+            elif it[0] == "stats":
+                self.stats = it[2]
+        self._commit([i for i in items if i[0] in ("s", "c")])
+
+    def _try_chunk(self, buf, offset: int, size: int, length: int | None = None) -> list | None:
+        """The items of a valid chunk record at ``offset`` (its length from the record, or
+        ``length`` from the index when the header itself may be damaged), else None."""
+        if length is None:
+            if offset + 9 > size or buf[offset] != _OP_CHUNK:
+                return None
+            length = 9 + _U64.unpack_from(buf, offset + 1)[0]
+        if length < 9 + 40 or offset + length > size:
+            return None
+        try:
+            return self._chunk(buf, offset + 9, offset + length) + [("next", offset + length)]
+        except Exception:  # noqa: BLE001 - any failure means "not a chunk here"
+            return None
+
+    def _resync(self, buf, mm, pos: int, size: int) -> tuple[int, list] | None:
+        """The next valid chunk at or after ``pos``: (offset, items) or None."""
+        for offset in sorted(o for o in self.index if o >= pos):
+            items = self._try_chunk(buf, offset, size, self.index[offset][0])
+            if items is not None:
+                return offset, items
+        p = pos
+        while True:
+            p = mm.find(bytes([_OP_CHUNK]), p + 1)
+            if p < 0 or p + 9 > size:
+                return None
+            items = self._try_chunk(buf, p, size)
+            if items is not None and next(i for i in items if i[0] == "crc")[1]:
+                return p, items  # CRC-valid: not a chance match inside other data
+
+    def _take_chunk(self, offset: int, items: list, seen: dict[bytes, int], digest: bytes) -> None:
+        if digest in seen:
+            self.mismatches.append(f"index mismatch: {self.file.name}: the chunk at byte {offset} is a copy of the "
+                                   f"chunk at byte {seen[digest]}; read once")
+            return
+        seen[digest] = offset
+        if not next(i for i in items if i[0] == "crc")[1]:
+            self.unverified += 1
+        times = next(i for i in items if i[0] == "times")
+        stamps = [i[2] for i in items if i[0] == "m"]
+        self.chunks.append(_ChunkSeen(offset, (times[1], times[2]), (min(stamps), max(stamps)) if stamps else None,
+                                      len(stamps)))
+        self._commit([i for i in items if i[0] in ("m", "s", "c")])
+
+    def _scan(self, buf, mm, size: int) -> None:
         name = self.file.name
         if size < 8 or bytes(buf[:8]) != _MAGIC:
             self.problems.append(f"{name} is not an MCAP file (bad magic)")
             return
         pos, in_summary = 8, False
+        seen: dict[bytes, int] = {}
         while pos < size:
+            problem = None
             if pos + 9 > size:
-                self.problems.append(f"{name}: truncated at byte {size} inside a record header; nothing after byte {pos} is kept")
+                problem = f"truncated at byte {size} inside a record header"
+            else:
+                end = pos + 9 + _U64.unpack_from(buf, pos + 1)[0]
+                if end > size:
+                    problem = (f"record at byte {pos} claims to end at byte {end}, past the end of the file "
+                               f"({size} bytes: truncated or damaged)")
+                else:
+                    items: list = []
+                    try:
+                        self._records(buf, pos, end, items)
+                    except (ValueError, struct.error, UnicodeDecodeError) as exc:
+                        problem = f"damaged at byte {pos} ({exc})"
+            if problem is None:
+                kind = items[0][0] if items else None
+                if kind == "chunk" and not in_summary:
+                    digest = hashlib.blake2b(buf[pos:end], digest_size=16).digest()
+                    try:
+                        self._take_chunk(pos, self._chunk(buf, items[0][1], items[0][2]), seen, digest)
+                    except Exception as exc:  # noqa: BLE001 - decompressors raise their own types
+                        # the record framing is intact, so skip just this chunk
+                        self.problems.append(f"{name}: chunk at byte {pos} dropped: {exc}")
+                elif kind == "end":
+                    if items[0][1] == _OP_FOOTER:
+                        self.complete = True
+                        return
+                    in_summary = True
+                elif kind is not None and kind != "chunk":
+                    if in_summary:  # only definitions are taken from the summary
+                        items = [i for i in items if i[0] in ("s", "c")]
+                    self._commit([i for i in items if i[0] in ("m", "s", "c")])
+                pos = end
+                continue
+            if in_summary:
+                self.problems.append(f"{name}: summary section {problem}; the data before it is complete")
                 return
-            end = pos + 9 + _U64.unpack_from(buf, pos + 1)[0]
-            if end > size:
-                self.problems.append(
-                    f"{name}: record at byte {pos} claims to end at byte {end}, past the end of the file "
-                    f"({size} bytes: truncated or damaged); nothing after byte {pos} is kept"
-                )
+            found = self._resync(buf, mm, pos, size)
+            if found is None:
+                self.problems.append(f"{name}: {problem}; no valid chunk after it, {size - pos} bytes lost")
                 return
-            items: list = []
-            try:
-                self._records(buf, pos, end, items)
-            except (ValueError, struct.error, UnicodeDecodeError) as exc:
-                self.problems.append(f"{name}: damaged at byte {pos} ({exc}); nothing after it is kept")
-                return
-            kind = items[0][0] if items else None
-            if kind == "chunk" and not in_summary:
-                try:
-                    chunk_items = self._chunk(buf, items[0][1], items[0][2])
-                except Exception as exc:  # decompressors raise their own types
-                    # the record framing is intact, so skip just this chunk
-                    self.problems.append(f"{name}: chunk at byte {pos} dropped: {exc}")
-                    chunk_items = []
-                self._commit(chunk_items)
-            elif kind == "end":
-                if items[0][1] == _OP_FOOTER:
-                    self.complete = True
-                    return
-                in_summary = True
-            elif kind is not None:
-                if in_summary:  # only definitions are taken from the summary
-                    items = [i for i in items if i[0] in ("s", "c")]
-                self._commit(items)
-            pos = end
+            at, chunk_items = found
+            lost = "the chunk's header" if at == pos else f"{at - pos} bytes skipped"
+            self.problems.append(f"{name}: {problem}; resynchronised on the chunk at byte {at} ({lost})")
+            nxt = next(i for i in chunk_items if i[0] == "next")[1]
+            self._take_chunk(at, chunk_items, seen, hashlib.blake2b(buf[at:nxt], digest_size=16).digest())
+            pos = nxt
         if not self.complete:
             self.problems.append(f"{name} has no footer: the recorder did not finish it (killed, crashed, or the file was cut)")
+
+    def _cross_check(self) -> None:
+        """The summary's chunk index and statistics against the chunks and messages read."""
+        name = self.file.name
+        by_offset = {c.offset: c for c in self.chunks}
+        for offset, (_, start_t, end_t) in sorted(self.index.items()):
+            c = by_offset.get(offset)
+            if c is None:
+                self.mismatches.append(f"index mismatch: {name}: the chunk index lists a chunk at byte {offset} that was not read")
+            elif c.held is not None and (start_t, end_t) != c.held:
+                self.mismatches.append(f"index mismatch: {name}: the chunk index gives the chunk at byte {offset} the time "
+                                       f"range {start_t}..{end_t} ns, its messages span {c.held[0]}..{c.held[1]} ns")
+        if self.index:
+            for c in self.chunks:
+                if c.offset not in self.index:
+                    self.mismatches.append(f"index mismatch: {name}: the chunk at byte {c.offset} is not in the chunk index")
+        for c in self.chunks:
+            if c.held is not None and c.declared != c.held:
+                self.mismatches.append(f"index mismatch: {name}: the chunk at byte {c.offset} declares the time range "
+                                       f"{c.declared[0]}..{c.declared[1]} ns, its messages span {c.held[0]}..{c.held[1]} ns")
+        if self.unverified and len(self.chunks) > self.unverified:
+            self.mismatches.append(f"index mismatch: {name}: {self.unverified} of {len(self.chunks)} chunks carry no CRC "
+                                   "(their contents cannot be verified)")
+        if self.stats is not None:
+            counts: dict[int, int] = {}
+            for cid, _, _ in self.messages:
+                counts[cid] = counts.get(cid, 0) + 1
+            for cid in sorted(set(counts) | set(self.stats)):
+                got, want = counts.get(cid, 0), self.stats.get(cid, 0)
+                if got != want:
+                    topic = self.channels.get(cid, (f"channel {cid}", ""))[0]
+                    kind = "truncated" if got < want else "index mismatch"
+                    self.mismatches.append(f"{kind}: {name}: the summary counts {want} messages on {topic}, the file holds {got}")
 
 
 def _scan_mcap_files(path: Path, files: Sequence[Path], wanted: set[str] | None) -> _RawBag:
     topics: dict[str, _Topic] = {}
     types: dict[str, str] = {}
     problems: list[str] = []
+    mismatches: list[str] = []
+    counts: dict[str, int] = {}
+    digests: dict[bytes, str] = {}
+    read: list[str] = []
     for f in files:
+        h = hashlib.blake2b(digest_size=16)
+        with f.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        if h.digest() in digests:
+            mismatches.append(f"index mismatch: {f.name} is a byte-identical copy of {digests[h.digest()]}; read once")
+            continue
+        digests[h.digest()] = f.name
+        read.append(f.name)
         scan = _McapScan(f).run()
         problems += scan.problems
+        mismatches += scan.mismatches
         undefined = 0
         rows: dict[str, list[tuple[int, bytes]]] = {}
         for cid, t, data in scan.messages:
@@ -646,7 +837,10 @@ def _scan_mcap_files(path: Path, files: Sequence[Path], wanted: set[str] | None)
                 undefined += 1
                 continue
             topic, msgtype = ch
-            types.setdefault(topic, msgtype)
+            prev = types.setdefault(topic, msgtype)
+            if prev != msgtype:
+                mismatches.append(f"index mismatch: {f.name}: {topic} has type {msgtype} here, {prev} in an earlier file")
+            counts[topic] = counts.get(topic, 0) + 1
             if wanted is None or topic in wanted:
                 rows.setdefault(topic, []).append((t, data))
         if undefined:
@@ -661,45 +855,110 @@ def _scan_mcap_files(path: Path, files: Sequence[Path], wanted: set[str] | None)
             order = sorted(range(len(td.log_ns)), key=td.log_ns.__getitem__)
             td.log_ns = [td.log_ns[i] for i in order]
             td.raw = [td.raw[i] for i in order]
-    return _RawBag("mcap", [f.name for f in files], topics, types, problems)
+    return _RawBag("mcap", read, topics, types, problems, mismatches, counts)
+
+
+def _load_metadata(file: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """metadata.yaml's ``rosbag2_bagfile_information`` or (None, why it is unusable)."""
+    import yaml
+
+    problem = regular_file_problem(file)
+    if problem == "does not exist":
+        return None, "no metadata.yaml (the recorder did not close the bag)"
+    if problem:
+        return None, f"metadata.yaml {problem}; ignored"
+    try:
+        doc = yaml.safe_load(file.read_text())
+        info = doc["rosbag2_bagfile_information"]
+        if not isinstance(info, dict):
+            raise TypeError("not a mapping")
+        return info, None
+    except Exception as exc:  # noqa: BLE001 - YAML and structure errors of every kind
+        return None, f"metadata.yaml unreadable ({type(exc).__name__}: {exc}); ignored"
+
+
+def _check_metadata(info: dict[str, Any], raw: _RawBag, on_disk: list[str]) -> list[str]:
+    """metadata.yaml against what the files hold: files, topics, types, counts."""
+    out: list[str] = []
+    try:
+        listed = [str(p) for p in info.get("relative_file_paths") or []]
+        for p in sorted({p for p in listed if listed.count(p) > 1}):
+            out.append(f"index mismatch: metadata.yaml lists {p} {listed.count(p)} times; read once")
+        for p in sorted(set(listed) - set(on_disk)):
+            out.append(f"index mismatch: metadata.yaml lists {p}, which is not in the bag folder")
+        for p in sorted(set(on_disk) - set(listed)):
+            out.append(f"index mismatch: {p} is in the bag folder but not in metadata.yaml")
+        declared: dict[str, tuple[str, int]] = {}
+        for row in info.get("topics_with_message_count") or []:
+            tm = row["topic_metadata"]
+            declared[str(tm["name"])] = (str(tm["type"]), int(row["message_count"]))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        return out + [f"index mismatch: metadata.yaml is malformed ({type(exc).__name__}: {exc}); its topics not checked"]
+    for topic in sorted(set(raw.counts) | set(declared)):
+        got = raw.counts.get(topic, 0)
+        if topic not in declared:
+            out.append(f"index mismatch: {topic} ({got} messages) is in the file but not in metadata.yaml")
+            continue
+        msgtype, want = declared[topic]
+        if topic in raw.types_by_topic and raw.types_by_topic[topic] != msgtype:
+            out.append(f"index mismatch: metadata.yaml gives {topic} the type {msgtype}, the file {raw.types_by_topic[topic]}")
+        if got < want:
+            out.append(f"truncated: {topic} holds {got} of the {want} messages metadata.yaml declares")
+        elif got > want:
+            out.append(f"index mismatch: {topic} holds {got} messages, metadata.yaml declares {want}")
+    return out
 
 
 def _read_raw(path: Path, wanted: set[str] | None, recover: bool) -> _RawBag:
+    """Every message of the bag, read from its storage files themselves (MCAP: our scan;
+    sqlite3: rosbags), cross-checked against the file's summary and metadata.yaml."""
     if not path.exists():
-        raise RecordingError(path, "episode bag directory does not exist")
-    if path.is_file():
-        raise RecordingError(path, "expected an episode bag directory, got a file")
+        what = "is a dangling symlink" if path.is_symlink() else "does not exist"
+        raise RecordingError(path, f"episode bag directory {what}")
+    if not path.is_dir():
+        raise RecordingError(path, f"expected an episode bag directory, got a file that {regular_file_problem(path) or 'is a regular file'}")
     mcaps, db3s = _storage_files(path)
-    has_meta = (path / "metadata.yaml").exists()
+    for f in mcaps + db3s:  # before any of them is opened: a FIFO would block, a device never end
+        problem = regular_file_problem(f)
+        if problem:
+            raise RecordingError(f, f"storage file {f.name} {problem}; refused")
+    info, meta_problem = _load_metadata(path / "metadata.yaml")
     if not mcaps and not db3s:
-        what = "a metadata.yaml but no" if has_meta else "no metadata.yaml and no"
+        what = "a metadata.yaml but no" if info is not None else "no usable metadata.yaml and no"
         raise RecordingError(path, f"not a ROS2 bag: {what} .mcap or .db3 storage file")
-    failure = None
-    if has_meta:
+    if mcaps:
+        raw = _scan_mcap_files(path, mcaps, wanted)
+        if info is not None:
+            raw.mismatches += _check_metadata(info, raw, [f.name for f in mcaps])
+        damage = ([meta_problem] if meta_problem else []) + raw.recovery
+        if damage and not recover:
+            raise RecordingError(path, "; ".join(damage) + "; pass recover=True to salvage its complete chunks")
+        raw.recovery = damage
+        if damage:
+            log.warning("%s: %s; recovered", path, damage[0])
+        return raw
+    if info is not None:
         try:
             return _read_rosbags(path, wanted)
         except Exception as exc:  # rosbags raises many types on damaged input
-            failure = f"rosbags cannot read the bag ({type(exc).__name__}: {exc})"
+            failure = f"rosbags cannot read the sqlite3 bag ({type(exc).__name__}: {exc})"
     else:
-        failure = "no metadata.yaml (the recorder did not close the bag)"
+        failure = meta_problem
     if not recover:
         raise RecordingError(path, failure + "; pass recover=True to salvage its complete chunks")
     log.warning("%s: %s; recovering", path, failure)
-    if mcaps:
-        raw = _scan_mcap_files(path, mcaps, wanted)
-    else:
-        try:
-            raws = [_read_rosbags(f, wanted) for f in db3s]
-        except Exception as exc:
-            raise RecordingError(db3s[0], f"sqlite3 storage unreadable ({type(exc).__name__}: {exc})") from None
-        raw = raws[0]
-        for extra in raws[1:]:
-            for topic, td in extra.topics.items():
-                into = raw.topics.setdefault(topic, _Topic(td.msgtype))
-                into.log_ns += td.log_ns
-                into.raw += td.raw
-            raw.types_by_topic.update(extra.types_by_topic)
-        raw.files = [f.name for f in db3s]
+    try:
+        raws = [_read_rosbags(f, wanted) for f in db3s]
+    except Exception as exc:
+        raise RecordingError(db3s[0], f"sqlite3 storage unreadable ({type(exc).__name__}: {exc})") from None
+    raw = raws[0]
+    for extra in raws[1:]:
+        for topic, td in extra.topics.items():
+            into = raw.topics.setdefault(topic, _Topic(td.msgtype))
+            into.log_ns += td.log_ns
+            into.raw += td.raw
+        raw.types_by_topic.update(extra.types_by_topic)
+    raw.files = [f.name for f in db3s]
     raw.recovery.insert(0, failure)
     return raw
 
@@ -1086,7 +1345,9 @@ def read_episode(bag_dir: str | Path, streams: Iterable[str] | None = None, *, r
         "ignored_topics": sorted(t for t in raw.types_by_topic if t not in known),
         "recovered": bool(raw.recovery),
         "recovery": raw.recovery,
-        "warnings": notes,
+        "truncated": [m for m in raw.mismatches if m.startswith("truncated")],
+        "index_mismatch": [m for m in raw.mismatches if not m.startswith("truncated")],
+        "warnings": raw.mismatches + notes,
     }
     return Episode(path=path, streams=out, intrinsics=intrinsics, metadata=metadata)
 

@@ -58,6 +58,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import ConfigError, RecordingError
+from .safety import check_owned, mark_owned
 from .streams import STRETCH_SPREAD, TACTILE_FRAME_HZ, TACTILE_SHAPE, stretch_spread
 
 CODEBASE_VERSION = "v3.0"
@@ -512,6 +513,7 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     check_target(target, layout)
     if target.exists() and not overwrite:
         raise ConfigError(f"export target {target} exists: pass overwrite=True (--overwrite) to replace it")
+    check_owned(target, "export", legacy_marker="_COMPLETE.json")  # replace only an export's own folder
     if robot_type is None and (layout.root / POINTER_FILE).exists():
         robot_type = _read_json(layout.root / POINTER_FILE).get("robot")
     exclude = dict(exclude or {})
@@ -524,6 +526,7 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     if tmp.exists():
         shutil.rmtree(tmp)
     (tmp / "meta").mkdir(parents=True)
+    mark_owned(tmp, "export")  # before the rename: the target is never without its marker
     (tmp / IN_PROGRESS_FILE).write_text(f"export of {layout.root} started by pid {os.getpid()}\n")
 
     tasks: dict[str, int] = {}

@@ -102,7 +102,7 @@ def summarize(path: str | Path) -> dict[str, Any]:
 
     path = Path(path)
     if not path.exists():
-        raise RecordingError(path, "no such episode or session")
+        raise RecordingError(path, "is a dangling symlink" if path.is_symlink() else "no such episode or session")
     if (path / SESSION_FILE).exists() or path.name == SESSION_FILE:
         session = load_session(path)
         rows, totals = [], {}
@@ -115,6 +115,8 @@ def summarize(path: str | Path) -> dict[str, Any]:
                 for name, st in row["summary"]["streams"].items():
                     totals[name] = totals.get(name, 0) + st["count"]
             rows.append(row)
+        for key, why in session.rejected.items():
+            rows.append({"episode_id": key, "task": "-", "outcome": "-", "error": f"refused by the session index: {why}"})
         return {
             "kind": "session",
             "path": str(session.root),
@@ -171,11 +173,12 @@ def format_summary(summary: dict[str, Any]) -> str:
         lines += [f"ERROR: {row['error']}"] if "error" in row else _episode_table(row["summary"])
     d = summary["demos_per_hour"]
     lines.append("")
-    lines.append(f"demos/hour: {_fmt(d['overall'], '.1f')} over {d['wall_s']:.1f} s wall time ({d['episodes']} episodes)")
+    # every figure through _fmt: a NaN became None in _jsonable
+    lines.append(f"demos/hour: {_fmt(d['overall'], '.1f')} over {_fmt(d['wall_s'], '.1f')} s wall time ({d['episodes']} episodes)")
     for task, t in d["per_task"].items():
         lines.append(
             f"  {task}: {t['episodes']} episodes, {_fmt(t['demos_per_hour'], '.1f')} demos/hour, "
-            f"mean duration {t['mean_duration_s']:.2f} s, success rate {_fmt(t['success_rate'], '.2f')}"
+            f"mean duration {_fmt(t['mean_duration_s'], '.2f')} s, success rate {_fmt(t['success_rate'], '.2f')}"
         )
     lines.append("totals: " + ", ".join(f"{k}={v}" for k, v in summary["totals"].items()))
     return "\n".join(lines)

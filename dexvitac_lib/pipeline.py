@@ -13,13 +13,18 @@ mtime - and the stage's settings). A stage whose marker matches is skipped; a st
 without a marker (interrupted) or with a stale one (inputs or settings changed) is
 removed and redone. A redone stage rewrites its files, which changes the fingerprint
 of the stages reading them, so exactly the stages downstream of a change are redone.
+
+Safety (``safety.py``): the session may neither contain nor lie inside ``OUT``; every
+stage folder carries an ownership marker written before the stage puts anything in it,
+and only a marked folder is ever removed (anything else in its place is refused); one
+run at a time holds ``OUT``'s lock; the partial folders an export killed half-way left
+are removed by the next run.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -27,6 +32,7 @@ from typing import Any, Callable
 from . import __version__
 from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot
 from .errors import ConfigError, RecordingError
+from .safety import OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, remove_owned
 
 STAGES = ("align", "denoise", "retarget", "export")
 MARKER_FILE = "_COMPLETE.json"
@@ -125,28 +131,45 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
         {"stages": {stage: "ran" | "skipped"}, "dataset": path, "episodes": exported
         count, "excluded": {episode_id: reason}}.
     """
-    from tqdm.auto import tqdm
-
-    from .denoise import denoise_aligned
     from .session import load_session
-    from .sync import align_session
 
     cfg = config or ProcessConfig(robot=robot)
     session_dir, out = Path(session_dir), Path(out_dir)
-    load_session(session_dir)  # a clear error before anything is written
-    if out.resolve() == session_dir.resolve() or session_dir.resolve() in out.resolve().parents:
-        raise ConfigError(f"output folder {out} lies inside the session {session_dir}: choose another place")
-    out.mkdir(parents=True, exist_ok=True)
+    check_disjoint([session_dir], out)
+    sess = load_session(session_dir)  # a clear error before anything is written
+    if not sess.episodes:
+        raise RecordingError(session_dir, "no valid episode in session.json: "
+                             + "; ".join(f"{k}: {v}" for k, v in sess.rejected.items()))
+    with OutputLock(out, "process"):
+        return _process_locked(session_dir, out, cfg, progress, force, dict(sess.rejected))
+
+
+def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: bool, force: bool,
+                    excluded: dict[str, str]) -> dict[str, Any]:
+    """:func:`process` once ``out`` is locked (``excluded``: the refused index entries)."""
+    from tqdm.auto import tqdm
+
+    from .denoise import denoise_aligned
+    from .sync import align_session
+
     pointer = {"session_dir": os.path.relpath(session_dir.resolve(), out.resolve()), "robot": cfg.robot}
     text = json.dumps(pointer, indent=2) + "\n"
+    if (out / POINTER_FILE).is_file():
+        try:
+            ours = "session_dir" in json.loads((out / POINTER_FILE).read_text())
+        except (OSError, ValueError, TypeError):
+            ours = False
+        if not ours:
+            raise ConfigError(f"{out / POINTER_FILE} exists and is not a process pointer: refusing to overwrite it")
+    elif (out / POINTER_FILE).exists() or (out / POINTER_FILE).is_symlink():
+        raise ConfigError(f"{out / POINTER_FILE} is not a regular file: refusing to overwrite it")
     if not (out / POINTER_FILE).exists() or (out / POINTER_FILE).read_text() != text:
         (out / POINTER_FILE).write_text(text)
     d = {s: out / STAGE_DIRS[s] for s in STAGES}
-    excluded: dict[str, str] = {}
+    clean_partials(out, STAGE_DIRS["export"])
 
     def align() -> dict[str, Any]:
         rep = align_session(session_dir, d["align"], method=cfg.method, workers=cfg.workers, progress=progress)
-        excluded.update(_failed(rep))
         return {"training_episodes": rep["training_episodes"], "failed": rep["failed"]}
 
     def denoise_() -> dict[str, Any]:
@@ -178,17 +201,22 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
                 status[name] = "skipped"
                 summary = json.loads((d[name] / MARKER_FILE).read_text()).get("summary", {})
             else:
-                if d[name].exists() and name != "export":  # the export replaces its folder atomically itself
-                    shutil.rmtree(d[name])
+                if name != "export":  # the export replaces its folder atomically itself
+                    remove_owned(d[name], name, legacy_marker=MARKER_FILE)
+                    claim_folder(d[name], name)
+                else:
+                    check_owned(d[name], name, legacy_marker=MARKER_FILE)
                 summary = run()
-                if name != "export":
-                    d[name].mkdir(parents=True, exist_ok=True)
                 write_marker(d[name], name, fp, summary)
                 status[name] = "ran"
+            # the first stage to fail an episode gives its reason (a later stage failing on
+            # an already-excluded episode only repeats the consequence)
             if name == "align":
-                excluded.update(_failed(summary))
+                for k, v in _failed(summary).items():
+                    excluded.setdefault(k, v)
             elif name == "export":
-                excluded.update(summary.get("excluded", {}))
+                for k, v in summary.get("excluded", {}).items():
+                    excluded.setdefault(k, v)
             bar.update()
     return {"stages": status, "dataset": str(d["export"]), "episodes": summary["total_episodes"],
             "frames": summary["total_frames"], "excluded": excluded}

@@ -20,6 +20,12 @@ Checks, per stream (``host_ns`` stamps in bag order):
     * glove: NaN values and dropouts (runs where all 20 channels repeat exactly);
     * pose: T265 tracker confidence below ``min_confidence``;
     * episode too short: tactile span below one anchor period or ``min_duration_s``.
+
+Checks of the read itself (``bag.read_episode``'s report in ``episode.metadata``), each
+an explicit reason that keeps the episode out of training unless the config opts in:
+    * "recovered": the bag was damaged or never closed, and was salvaged;
+    * "truncated": fewer messages than the file's summary or metadata.yaml declare;
+    * "index mismatch": the summary, chunk index or metadata.yaml disagree with the data.
 """
 from __future__ import annotations
 
@@ -54,6 +60,8 @@ class QualityConfig:
         max_dropout_fraction: glove samples inside dropouts tolerated.
         min_confidence: T265 confidence below this is "low" (0 failed .. 3 high).
         max_low_confidence_fraction: low-confidence pose samples tolerated.
+        allow_recovered / allow_truncated / allow_index_mismatch: let an episode with that
+            read report pass (it is then only a warning).
     """
 
     required_streams: tuple[str, ...] = STREAM_NAMES
@@ -69,6 +77,9 @@ class QualityConfig:
     max_dropout_fraction: float = 0.1
     min_confidence: int = 2
     max_low_confidence_fraction: float = 0.1
+    allow_recovered: bool = False
+    allow_truncated: bool = False
+    allow_index_mismatch: bool = False
 
     def __post_init__(self) -> None:
         unknown = set(self.required_streams) - set(STREAMS)
@@ -266,8 +277,23 @@ def check_episode(episode: Episode, config: QualityConfig | None = None, name: s
         if extra is not None:
             st.update(extra(arr, cfg, fail, warn))
         stats[s] = st
+    _read_report(episode.metadata, cfg, fail, warn)
     label = name or Path(str(episode.path)).name
     return EpisodeQuality(label, not fail, fail, warn, stats)
+
+
+def _read_report(md: dict[str, Any], cfg: QualityConfig, fail: list[str], warn: list[str]) -> None:
+    """The reader's verdict on the file (recovered / truncated / index mismatch) as reasons."""
+    def note(kind: str, items: list[str], allowed: bool) -> None:
+        if not items:
+            return
+        more = f" (+{len(items) - 1} more)" if len(items) > 1 else ""
+        (warn if allowed else fail).append(f"{kind}: {items[0]}{more}")
+
+    note("recovered", list(md.get("recovery", [])) if md.get("recovered") else [], cfg.allow_recovered)
+    note("truncated", [m.removeprefix("truncated: ") for m in md.get("truncated", [])], cfg.allow_truncated)
+    note("index mismatch", [m.removeprefix("index mismatch: ") for m in md.get("index_mismatch", [])],
+         cfg.allow_index_mismatch)
 
 
 def check_session(session_dir: str | Path, config: QualityConfig | None = None, out_dir: str | Path | None = None,
@@ -290,7 +316,8 @@ def check_session(session_dir: str | Path, config: QualityConfig | None = None, 
         else:
             rows.append(check_episode(ep, config, rec.episode_id).to_dict())
     report = {"episodes": rows, "passed": [r["episode"] for r in rows if r["passed"]],
-              "failed": {r["episode"]: r["reasons"] for r in rows if not r["passed"]}}
+              "failed": {**{k: [f"refused by the session index: {v}"] for k, v in sess.rejected.items()},
+                         **{r["episode"]: r["reasons"] for r in rows if not r["passed"]}}}
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / QUALITY_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True))

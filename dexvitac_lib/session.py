@@ -9,11 +9,19 @@
 ``path`` is the episode's bag directory relative to the session folder; ``start_ns`` /
 ``end_ns`` are shared-clock stamps (int ns); ``outcome`` is "success", "failure", or
 another label ("unlabelled").
+
+The index is validated entry by entry before anything reads it (:func:`load_session`):
+an episode id must match ``EPISODE_ID_PATTERN`` and be unique, the path must stay inside
+the session folder once resolved (symlinks followed), task / operator / environment
+must be safe names (no path separators, no ``..``, no control characters), the stamps
+ordered and the duration finite. A bad entry is refused alone - it goes into
+``Session.rejected`` with its reason - and the other episodes go on.
 """
 from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -22,6 +30,24 @@ from .errors import ConfigError, RecordingError
 from .streams import Episode
 
 SESSION_FILE = "session.json"
+EPISODE_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+"""An episode id: names a folder of every stage and a dataset row, so a plain file name."""
+_UNSAFE = re.compile(r"[/\\\x00-\x1f\x7f]")
+
+
+def check_episode_id(episode_id: str) -> str | None:
+    """Why ``episode_id`` is not a safe id, or None."""
+    if not isinstance(episode_id, str) or not EPISODE_ID_PATTERN.fullmatch(episode_id) or ".." in episode_id:
+        return (f"episode id {episode_id!r} is not a safe id (letters, digits, '_', '.', '-'; "
+                "starting with a letter or digit; no '..'; at most 128 characters)")
+    return None
+
+
+def check_label(value: str, what: str) -> str | None:
+    """Why a task / operator / environment label is unsafe, or None (spaces are fine)."""
+    if not value or not value.strip() or _UNSAFE.search(value) or ".." in value or len(value) > 256:
+        return f"{what} {value!r} is not a safe name (no path separators, '..' or control characters; 1..256 characters)"
+    return None
 
 
 @dataclass
@@ -39,12 +65,25 @@ class EpisodeRecord:
     path: str
 
     def __post_init__(self) -> None:
-        if not self.episode_id:
-            raise ConfigError("episode_id must not be empty")
+        problem = self.problem()
+        if problem:
+            raise ConfigError(problem)
+
+    def problem(self) -> str | None:
+        """What is wrong with the record on its own (not against a session folder), or None."""
+        for why in (check_episode_id(self.episode_id), check_label(self.task, "task"),
+                    check_label(self.operator, "operator"), check_label(self.environment, "environment")):
+            if why:
+                return why
         if self.end_ns < self.start_ns:
-            raise ConfigError(f"episode {self.episode_id}: end_ns {self.end_ns} before start_ns {self.start_ns}")
-        if Path(self.path).is_absolute():
-            raise ConfigError(f"episode {self.episode_id}: path must be relative to the session folder, got {self.path}")
+            return f"episode {self.episode_id}: end_ns {self.end_ns} before start_ns {self.start_ns}"
+        if not math.isfinite(self.duration_s) or self.duration_s < 0:
+            return f"episode {self.episode_id}: duration_s {self.duration_s} is not a finite number >= 0"
+        if not self.path or Path(self.path).is_absolute():
+            return f"episode {self.episode_id}: path must be relative to the session folder, got {self.path!r}"
+        if "\0" in self.path:
+            return f"episode {self.episode_id}: path contains NUL"
+        return None
 
 
 _KEYS = tuple(f.name for f in fields(EpisodeRecord))
@@ -59,11 +98,14 @@ class Session:
         root: the session folder.
         episodes: the episode records, in recording order.
         extra: other top-level keys of ``session.json``, kept as they are.
+        rejected: index entries refused by :func:`load_session`: key (the episode id, or
+            ``episodes[i]`` when the id itself is unusable) -> reason.
     """
 
     root: Path
     episodes: list[EpisodeRecord] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    rejected: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -101,30 +143,69 @@ def load_session(path: str | Path) -> Session:
     Raises:
         RecordingError: missing or malformed ``session.json``, naming the entry and key.
     """
+    from .bag import regular_file_problem
+
     path = Path(path)
     file = path if path.name == SESSION_FILE else path / SESSION_FILE
+    problem = regular_file_problem(file)
+    if problem == "does not exist":
+        raise RecordingError(file, "no session.json (not a session folder)")
+    if problem:
+        raise RecordingError(file, f"session.json {problem}")
     try:
         doc = json.loads(file.read_text())
-    except FileNotFoundError:
-        raise RecordingError(file, "no session.json (not a session folder)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RecordingError(file, f"session.json unreadable: {exc}") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("episodes"), list):
         raise RecordingError(file, 'session.json must be an object with an "episodes" list')
-    records = []
+    root = file.parent
+    records: list[EpisodeRecord] = []
+    rejected: dict[str, str] = {}
+    ids = [e.get("episode_id") if isinstance(e, dict) else None for e in doc["episodes"]]
     for i, entry in enumerate(doc["episodes"]):
-        if not isinstance(entry, dict):
-            raise RecordingError(file, f"episodes[{i}] is not an object")
-        missing = [k for k in _KEYS if k not in entry]
-        if missing:
-            raise RecordingError(file, f"episodes[{i}] lacks {missing}")
-        try:
-            values = {k: _TYPES.get(k, str)(entry[k]) for k in _KEYS}
-            records.append(EpisodeRecord(**values))
-        except (TypeError, ValueError) as exc:
-            raise RecordingError(file, f"episodes[{i}] ({entry.get('episode_id')}): {exc}") from None
+        eid = ids[i]
+        key = eid if isinstance(eid, str) and check_episode_id(eid) is None and ids.count(eid) == 1 else f"episodes[{i}]"
+        record, why = _record(entry, i, root, ids)
+        if why:
+            rejected[key] = why
+        else:
+            records.append(record)
+    bags: dict[Path, str] = {}
+    for r in list(records):  # two entries naming one bag: neither is trusted
+        b = (root / r.path).resolve()
+        if b in bags:
+            other = bags[b]
+            for rec in [x for x in records if x.episode_id in (other, r.episode_id)]:
+                records.remove(rec)
+                rejected[rec.episode_id] = f"episode {rec.episode_id}: path {rec.path!r} names the same bag as another entry"
+        bags.setdefault(b, r.episode_id)
     extra = {k: v for k, v in doc.items() if k != "episodes"}
-    return Session(file.parent, records, extra)
+    return Session(root, records, extra, rejected)
+
+
+def _record(entry: Any, i: int, root: Path, ids: list[Any]) -> tuple[EpisodeRecord | None, str | None]:
+    """One index entry as a record, or why it is refused."""
+    if not isinstance(entry, dict):
+        return None, f"episodes[{i}] is not an object"
+    missing = [k for k in _KEYS if k not in entry]
+    if missing:
+        return None, f"episodes[{i}] lacks {missing}"
+    eid = entry["episode_id"]
+    if ids.count(eid) > 1:
+        return None, f"episodes[{i}]: episode id {eid!r} is used by {ids.count(eid)} entries"
+    try:
+        values = {k: _TYPES.get(k, str)(entry[k]) for k in _KEYS}
+        if any(not isinstance(entry[k], str) for k in _KEYS if k not in _TYPES):
+            raise TypeError("text fields must be strings")
+        if any(isinstance(entry[k], bool) for k in _TYPES):
+            raise TypeError("stamps and duration must be numbers")
+        record = EpisodeRecord(**values)
+    except (TypeError, ValueError, OverflowError, ConfigError) as exc:
+        return None, f"episodes[{i}] ({eid!r}): {exc}"
+    bag = (root / record.path).resolve()
+    if not bag.is_relative_to(root.resolve()) or bag == root.resolve():
+        return None, f"episode {record.episode_id}: path {record.path!r} leads outside the session folder ({bag})"
+    return record, None
 
 
 def iter_episodes(

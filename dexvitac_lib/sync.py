@@ -754,7 +754,8 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         "pooled_latency_ns": pooled,
         "episodes": results,
         "training_episodes": [r["episode_id"] for r in results if r["status"] == "aligned" and r["passed"]],
-        "failed": {r["episode_id"]: r["reasons"] for r in results if not (r["status"] == "aligned" and r["passed"])},
+        "failed": {**{k: [f"refused by the session index: {v}"] for k, v in sess.rejected.items()},
+                   **{r["episode_id"]: r["reasons"] for r in results if not (r["status"] == "aligned" and r["passed"])}},
     }
     (out / SESSION_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True, default=_json_default))
     return report

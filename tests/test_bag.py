@@ -389,17 +389,27 @@ def test_garbage_in_a_record_header_keeps_what_precedes_it(synthetic_bag, tmp_pa
     at = _chunk_offsets(mcap)[3]
     data[at : at + 9] = b"\x42" + struct.pack("<Q", 2**40)  # bad opcode, absurd length
     mcap.write_bytes(bytes(data))
-    # with the summary intact, the index still locates the (intact) chunk data
+    # with the summary intact, the chunk index locates the (intact) chunk data: nothing
+    # lost, but the damage is reported
     ep = read_episode(bag)
-    assert not ep.metadata["recovered"] and len(ep["pose"]) == len(full["pose"])
-    # without it (a killed recorder's file), the scan stops at the damage
+    assert ep.metadata["recovered"] and len(ep["pose"]) == len(full["pose"])
+    assert any("resynchronised on the chunk at byte" in n for n in ep.metadata["recovery"])
+    # without it (a killed recorder's file), the scan loses the damaged chunk only: it
+    # resynchronises on the next valid chunk
     (bag / "metadata.yaml").unlink()
-    mcap.write_bytes(bytes(data[: _chunk_offsets(synthetic_bag / "episode.mcap")[-1]]))
+    cut = _chunk_offsets(synthetic_bag / "episode.mcap")[-1]
+    mcap.write_bytes(bytes(data[:cut]))
     ep = read_episode(bag)
     assert ep.metadata["recovered"]
-    assert any("damaged at byte" in n or "past the end" in n for n in ep.metadata["recovery"])
-    _assert_prefix_of(ep, full)
+    assert any("past the end" in n and "resynchronised" in n for n in ep.metadata["recovery"])
+    for name in STREAM_NAMES:
+        got, want = ep[name], full[name]
+        idx = np.searchsorted(want.host_ns, got.host_ns)
+        assert np.array_equal(want.host_ns[idx], got.host_ns)  # every message kept is intact
     assert len(ep["pose"]) < len(full["pose"])
+    with open(synthetic_bag / "episode.mcap", "rb") as f:
+        damaged_end = make_reader(f).get_summary().chunk_indexes[3].message_end_time
+    assert ep["glove"].host_ns[-1] > damaged_end  # chunks after the damage are kept
 
 
 def test_a_file_of_garbage_is_a_clear_error(tmp_path):

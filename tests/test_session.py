@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import pytest
@@ -95,8 +96,6 @@ def test_collect_synthetic_session_timing(tmp_path):
         (None, "no session.json"),
         ("{not json", "unreadable"),
         ('{"episodes": 3}', "episodes"),
-        ('{"episodes": [{"episode_id": "a"}]}', r"episodes\[0\] lacks"),
-        ('{"episodes": [7]}', "not an object"),
     ],
 )
 def test_bad_session_json_is_a_clear_error(tmp_path, text, match):
@@ -105,3 +104,12 @@ def test_bad_session_json_is_a_clear_error(tmp_path, text, match):
     with pytest.raises(RecordingError, match=match) as err:
         load_session(tmp_path)
     assert "session.json" in str(err.value)
+
+
+@pytest.mark.parametrize("text,key,match", [('{"episodes": [{"episode_id": "a"}]}', "a", r"episodes\[0\] lacks"),
+                                            ('{"episodes": [7]}', "episodes[0]", "not an object")])
+def test_a_bad_index_entry_is_refused_alone(tmp_path, text, key, match):
+    (tmp_path / "session.json").write_text(text)
+    s = load_session(tmp_path)
+    assert s.episodes == [] and list(s.rejected) == [key]
+    assert re.search(match, s.rejected[key])
