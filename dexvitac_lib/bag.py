@@ -550,8 +550,10 @@ class _McapScan:
     summary/index disagreements with the data into ``mismatches``.
     """
 
-    def __init__(self, file: Path):
+    def __init__(self, file: Path, seen: dict[bytes, str] | None = None):
         self.file = file
+        self.seen = {} if seen is None else seen  # chunk digest -> where first read (shared by a bag's files)
+        self.copies: list[tuple[int, str]] = []  # (offset, where the original was read)
         self.schemas: dict[int, str] = {}
         self.channels: dict[int, tuple[str, str]] = {}  # id -> (topic, schema name)
         self.messages: list[tuple[int, int, bytes]] = []  # (channel, log_ns, data)
@@ -645,8 +647,7 @@ class _McapScan:
                 self._scan(buf, mm, size)
             finally:
                 buf.release()
-        if self.complete or self.index:
-            self._cross_check()
+        self._cross_check()
         return self
 
     def _summary(self, buf, size: int) -> None:
@@ -702,12 +703,11 @@ class _McapScan:
             if items is not None and next(i for i in items if i[0] == "crc")[1]:
                 return p, items  # CRC-valid: not a chance match inside other data
 
-    def _take_chunk(self, offset: int, items: list, seen: dict[bytes, int], digest: bytes) -> None:
-        if digest in seen:
-            self.mismatches.append(f"index mismatch: {self.file.name}: the chunk at byte {offset} is a copy of the "
-                                   f"chunk at byte {seen[digest]}; read once")
+    def _take_chunk(self, offset: int, items: list, digest: bytes) -> None:
+        if digest in self.seen:
+            self.copies.append((offset, self.seen[digest]))
             return
-        seen[digest] = offset
+        self.seen[digest] = f"{self.file.name} byte {offset}"
         if not next(i for i in items if i[0] == "crc")[1]:
             self.unverified += 1
         times = next(i for i in items if i[0] == "times")
@@ -722,7 +722,6 @@ class _McapScan:
             self.problems.append(f"{name} is not an MCAP file (bad magic)")
             return
         pos, in_summary = 8, False
-        seen: dict[bytes, int] = {}
         while pos < size:
             problem = None
             if pos + 9 > size:
@@ -743,7 +742,7 @@ class _McapScan:
                 if kind == "chunk" and not in_summary:
                     digest = hashlib.blake2b(buf[pos:end], digest_size=16).digest()
                     try:
-                        self._take_chunk(pos, self._chunk(buf, items[0][1], items[0][2]), seen, digest)
+                        self._take_chunk(pos, self._chunk(buf, items[0][1], items[0][2]), digest)
                     except Exception as exc:  # noqa: BLE001 - decompressors raise their own types
                         # the record framing is intact, so skip just this chunk
                         self.problems.append(f"{name}: chunk at byte {pos} dropped: {exc}")
@@ -769,7 +768,7 @@ class _McapScan:
             lost = "the chunk's header" if at == pos else f"{at - pos} bytes skipped"
             self.problems.append(f"{name}: {problem}; resynchronised on the chunk at byte {at} ({lost})")
             nxt = next(i for i in chunk_items if i[0] == "next")[1]
-            self._take_chunk(at, chunk_items, seen, hashlib.blake2b(buf[at:nxt], digest_size=16).digest())
+            self._take_chunk(at, chunk_items, hashlib.blake2b(buf[at:nxt], digest_size=16).digest())
             pos = nxt
         if not self.complete:
             self.problems.append(f"{name} has no footer: the recorder did not finish it (killed, crashed, or the file was cut)")
@@ -777,6 +776,9 @@ class _McapScan:
     def _cross_check(self) -> None:
         """The summary's chunk index and statistics against the chunks and messages read."""
         name = self.file.name
+        if self.copies:
+            self.mismatches.append(f"index mismatch: {name}: {len(self.copies)} chunks are byte-identical copies of chunks "
+                                   f"already read (the first, at byte {self.copies[0][0]}, of {self.copies[0][1]}); read once")
         by_offset = {c.offset: c for c in self.chunks}
         for offset, (_, start_t, end_t) in sorted(self.index.items()):
             c = by_offset.get(offset)
@@ -814,19 +816,9 @@ def _scan_mcap_files(path: Path, files: Sequence[Path], wanted: set[str] | None)
     problems: list[str] = []
     mismatches: list[str] = []
     counts: dict[str, int] = {}
-    digests: dict[bytes, str] = {}
-    read: list[str] = []
+    seen: dict[bytes, str] = {}  # a chunk is read once, whichever file holds a copy of it
     for f in files:
-        h = hashlib.blake2b(digest_size=16)
-        with f.open("rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        if h.digest() in digests:
-            mismatches.append(f"index mismatch: {f.name} is a byte-identical copy of {digests[h.digest()]}; read once")
-            continue
-        digests[h.digest()] = f.name
-        read.append(f.name)
-        scan = _McapScan(f).run()
+        scan = _McapScan(f, seen).run()
         problems += scan.problems
         mismatches += scan.mismatches
         undefined = 0
@@ -855,7 +847,7 @@ def _scan_mcap_files(path: Path, files: Sequence[Path], wanted: set[str] | None)
             order = sorted(range(len(td.log_ns)), key=td.log_ns.__getitem__)
             td.log_ns = [td.log_ns[i] for i in order]
             td.raw = [td.raw[i] for i in order]
-    return _RawBag("mcap", read, topics, types, problems, mismatches, counts)
+    return _RawBag("mcap", [f.name for f in files], topics, types, problems, mismatches, counts)
 
 
 def _load_metadata(file: Path) -> tuple[dict[str, Any] | None, str | None]:
