@@ -1,0 +1,55 @@
+"""Kill tests (issue #10): ``kill -9`` of ``process`` then a rerun gives a byte-identical
+dataset, no orphan workers and no leftover partial folders; a second concurrent run into
+the same output folder is refused with a clear message.
+
+CI kills once, on a tiny synthetic session; ``tests/benchmarks/test_bench_kill.py``
+kills at many moments of every stage.
+"""
+from __future__ import annotations
+
+import subprocess
+import time
+
+import pytest
+from dataset_fixtures import make_session
+from kill_runs import dataset_files, env, kill_and_rerun, leftovers, process_cmd, run_process
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A 2-episode synthetic session and a clean run of it: (session, dataset files, wall s)."""
+    root = tmp_path_factory.mktemp("kill")
+    session = make_session(root / "session", episodes=2, duration_s=1.5)
+    t0 = time.monotonic()
+    res = run_process(session, root / "clean")
+    assert res.returncode == 0, res.stderr[-2000:]
+    return session, dataset_files(root / "clean"), time.monotonic() - t0
+
+
+def test_a_second_concurrent_run_is_refused_clearly(tiny, tmp_path):
+    session, clean, _ = tiny
+    first = subprocess.Popen(process_cmd(session, tmp_path / "out"), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, env=env())
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "out" / ".dexvitac.lock").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        second = run_process(session, tmp_path / "out")
+        assert second.returncode == 2
+        assert f"in use by another 'process' run (pid {first.pid}" in second.stderr
+        assert "Traceback" not in second.stderr
+        assert first.wait(timeout=600) == 0
+    finally:
+        first.kill()
+    assert dataset_files(tmp_path / "out") == clean and leftovers(tmp_path / "out") == []
+
+
+def test_kill_9_then_rerun_gives_the_same_dataset(tiny, tmp_path):
+    session, clean, wall_s = tiny
+    r = kill_and_rerun(session, tmp_path / "out", delay_s=0.6 * wall_s)  # in the later stages
+    assert r.orphans == []
+    assert r.rerun.returncode == 0, r.rerun.stderr[-2000:]
+    assert r.files == clean
+    assert r.leftovers == []
