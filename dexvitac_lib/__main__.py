@@ -49,7 +49,8 @@ def _info(sub: argparse._SubParsersAction) -> Runner:
 @subcommand
 def _collect(sub: argparse._SubParsersAction) -> Runner:
     p = sub.add_parser("collect", help="record a session of episodes (simulated rig, or synthetic sources)")
-    p.add_argument("--task", choices=(*TASK_NAMES, "all"), required=True, help="a task, or all four")
+    p.add_argument("--task", choices=(*TASK_NAMES, "all", "calibration"), required=True,
+                   help="a task, all four, or the rig-latency calibration routine (taps and wrist stops)")
     p.add_argument("--episodes", type=int, required=True, help="number of episodes (per task)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="new session folder")
@@ -96,19 +97,41 @@ def _align(sub: argparse._SubParsersAction) -> Runner:
     p = sub.add_parser("align", help="tactile-anchored alignment + quality gate of every episode of a session")
     p.add_argument("session", type=Path, help="session folder (with session.json)")
     p.add_argument("--out", type=Path, required=True, help="output folder: <episode_id>/aligned.parquet, sync_report.json")
-    p.add_argument("--method", choices=("paper", "offset"), default="paper",
-                   help="paper: nearest host stamps (the paper's rule); offset: clock-offset corrected")
+    p.add_argument("--method", choices=("paper", "offset"), default=None,
+                   help="paper: nearest host stamps (the paper's rule, the default); offset: clock-offset "
+                        "corrected (the default with --calibration)")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="rig_calibration.json from `calibrate`: subtract the rig's measured latencies")
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
 
     def run(args: argparse.Namespace) -> int:
         from .sync import align_session
 
-        report = align_session(args.session, args.out, method=args.method, workers=args.workers)
+        args.method = args.method or ("offset" if args.calibration else "paper")
+        report = align_session(args.session, args.out, method=args.method, workers=args.workers,
+                               calibration=args.calibration)
         n_ok, failed = len(report["training_episodes"]), report["failed"]
         print(f"aligned {len(report['episodes'])} episodes ({args.method}) -> {args.out}: "
               f"{n_ok} pass the quality gate, {len(failed)} excluded")
         for episode_id, reasons in sorted(failed.items()):
             print(f"  excluded {episode_id}: {'; '.join(map(str, reasons))}")
+        return 0
+
+    p.set_defaults(run=run)
+    return run
+
+
+@subcommand
+def _calibrate(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("calibrate", help="rig latencies relative to the tactile clock from a calibration recording")
+    p.add_argument("recording", type=Path, help="a calibration session (collect --task calibration) or episode bag")
+    p.add_argument("--out", type=Path, default=Path("rig_calibration.json"), help="calibration file to write")
+
+    def run(args: argparse.Namespace) -> int:
+        from .calibration import calibrate, format_calibration
+
+        print(format_calibration(calibrate(args.recording, args.out)))
+        print(f"wrote {args.out}")
         return 0
 
     p.set_defaults(run=run)

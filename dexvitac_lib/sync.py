@@ -91,9 +91,11 @@ class SyncConfig:
         tolerance_ns: per stream, the largest |stamp difference| a match may have (ns);
             streams not named use ``default_tolerance_ns``.
         default_tolerance_ns: half an anchor period (8.33 ms) by default.
-        latency_ns: ``offset`` method only - fixed latencies (ns, relative to tactile)
-            that replace the cross-correlation estimate for the streams named (e.g. from
-            a calibration tap); ``{}`` estimates all.
+        latency_ns: fixed latencies (ns, relative to tactile) of the streams named, e.g.
+            from a rig calibration (:mod:`.calibration`). ``paper``: subtracted from the
+            host stamps before the paper's rule; ``offset``: they replace the
+            cross-correlation estimate. ``{}`` (default): ``paper`` uses the stamps as
+            recorded, ``offset`` estimates all.
         estimate_latency: ``offset`` method - estimate latencies at all (False: only the
             clock-line de-jittering).
         max_lag_ns: largest latency the cross-correlation searches (+/-).
@@ -500,19 +502,20 @@ def align_paper(episode: Episode, config: SyncConfig | None = None, truth: pd.Da
         config: tolerances; truth: optional ``truth.parquet`` table for error figures.
     """
     config = config or SyncConfig()
+    offsets = {s: int(config.latency_ns.get(s, 0)) for s in (ANCHOR, *MATCHED)}  # calibrated latencies, else 0
     t_anchor, tac_idx = _anchor(episode)
+    t_anchor = t_anchor - offsets[ANCHOR]
     indices: dict[str, np.ndarray] = {}
     for s in MATCHED:
         if s not in episode.streams:
             indices[s] = np.full(t_anchor.size, -1, np.int64)
             continue
-        stamps = episode.streams[s].host_ns
+        stamps = np.asarray(episode.streams[s].host_ns, np.int64) - offsets[s]
         tol = config.tolerance(s)
         if s == "glove":
             indices[s] = match_slots(t_anchor, stamps, STREAMS[s].period_ns, tol)
         else:  # camera: frame-level nearest; pose: binary-search nearest
             indices[s] = match_nearest(t_anchor, stamps, tol)
-    offsets = {s: 0 for s in (ANCHOR, *MATCHED)}
     return _result("paper", episode, t_anchor, tac_idx, indices, offsets, truth, {})
 
 
@@ -714,7 +717,7 @@ def pool_latencies(diags: list[dict[str, dict[str, Any]]], pairs: tuple[tuple[st
 
 def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "paper", workers: int = 2,
                   progress: bool = True, config: SyncConfig | None = None, quality_config=None,
-                  pool: bool = True) -> dict[str, Any]:
+                  pool: bool = True, calibration: str | Path | None = None) -> dict[str, Any]:
     """Align every episode of a session in parallel; write ``out_dir/session_report.json``.
 
     Each episode goes to ``out_dir/<episode_id>/``. The session report lists every
@@ -728,6 +731,9 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         pool: ``offset`` only - first estimate latencies on every episode, then align all
         with the session medians (:func:`pool_latencies`); streams given in
         ``config.latency_ns`` are kept as given.
+        calibration: a ``rig_calibration.json`` (:func:`.calibration.load_latencies`):
+        its latencies join ``config.latency_ns`` (those given there win) for either
+        method; None: the method as configured.
     """
     from dataclasses import replace
 
@@ -736,6 +742,10 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     if method not in METHODS:
         raise ConfigError(f"unknown alignment method '{method}' (choose from {sorted(METHODS)})")
     config = config or SyncConfig()
+    if calibration is not None:
+        from .calibration import load_latencies
+
+        config = replace(config, latency_ns={**load_latencies(calibration), **config.latency_ns})
     sess = session_mod.load_session(session_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -752,6 +762,7 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         "method": method,
         "session_dir": str(session_dir),
         "pooled_latency_ns": pooled,
+        **({} if calibration is None else {"calibration": str(calibration)}),
         "episodes": results,
         "training_episodes": [r["episode_id"] for r in results if r["status"] == "aligned" and r["passed"]],
         "failed": {r["episode_id"]: r["reasons"] for r in results if not (r["status"] == "aligned" and r["passed"])},

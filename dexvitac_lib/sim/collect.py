@@ -38,13 +38,14 @@ _NS = 1_000_000_000
 
 
 def task_list(task: str | Sequence[str]) -> list[str]:
-    """The tasks a session covers: one name, "all" (every task in ``TASKS``) or a list."""
-    from .tasks import TASKS
+    """The tasks a session covers: one name (of ``RECORDABLE``), "all" (the paper's four
+    tasks, ``TASKS``) or a list."""
+    from .tasks import RECORDABLE, TASKS
 
     names = list(TASKS) if task == "all" else [task] if isinstance(task, str) else list(task)
-    unknown = [t for t in names if t not in TASKS]
+    unknown = [t for t in names if t not in RECORDABLE]
     if unknown or not names:
-        raise ConfigError(f"unknown task(s) {unknown or names}; known: {sorted(TASKS)} or 'all'")
+        raise ConfigError(f"unknown task(s) {unknown or names}; known: {sorted(RECORDABLE)} or 'all'")
     if len(set(names)) != len(names):
         raise ConfigError(f"task list repeats a task: {names}")
     return names

@@ -51,7 +51,7 @@ from .sensors import (
     T265Config, T265Model,
 )
 from .tactile import TactileSensorConfig, TactileSensorModel, hand_pressure
-from .tasks import TASKS
+from .tasks import RECORDABLE
 from .tasks.base import OPERATORS
 
 _NS = 1_000_000_000
@@ -155,9 +155,9 @@ def operator_style(name: str):
 
 
 def _make_task(task_name: str, rng: np.random.Generator, operator: str | None):
-    if task_name not in TASKS:
-        raise ConfigError(f"unknown task {task_name!r}; known: {sorted(TASKS)}")
-    return TASKS[task_name](rng, operator=None if operator is None else operator_style(operator))
+    if task_name not in RECORDABLE:
+        raise ConfigError(f"unknown task {task_name!r}; known: {sorted(RECORDABLE)}")
+    return RECORDABLE[task_name](rng, operator=None if operator is None else operator_style(operator))
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -174,7 +174,7 @@ def run_episode(task_name: str, seed: int, bag_dir: str | Path, *, camera: bool 
     """Simulate and record one episode into ``bag_dir``.
 
     Args:
-        task_name: a key of ``sim.tasks.TASKS``.
+        task_name: a key of ``sim.tasks.RECORDABLE`` (a paper task or the calibration routine).
         seed: decides everything random (scene, demonstrator, sensors, clocks).
         bag_dir: the episode's bag directory (must not exist yet).
         camera: render and record the fisheye camera (False: no camera stream, fast).
