@@ -17,7 +17,7 @@ Events (one per landing of the hand on the table, found from the tactile stream)
 * **pose** (a wrist stop) - the T265 position along its motion moves steadily and stops
   when the hand lands: the knee of the position.
 * **camera** (a wrist stop) - the wrist camera's image stops moving: the knee of the
-  accumulated image motion (sum of mean |frame difference|), a position-like signal.
+  accumulated image motion (:func:`image_motion`, mean optical flow), position-like.
 
 Each knee is a continuous two-slope least-squares fit (:func:`fit_knee`) on the
 de-jittered host stamps (``sync.fit_clock``: a line through host vs device stamps), in
@@ -33,7 +33,8 @@ when a stream has fewer than ``min_events`` usable events or its interval is wid
 Output ``rig_calibration.json``: ``latency_ns`` (stream -> int ns, tactile 0) - what
 :func:`load_latencies` returns and alignment subtracts - and per stream ``latency_ms``,
 ``ci_ms`` [lo, hi], ``n_events``, ``mad_ms``, ``events_ms`` (every event's lag), plus
-``drift_ppm`` per device, the sources and the configuration.
+``drift_ppm`` (and its standard error ``drift_se_ppm``) per device, the sources and the
+configuration.
 """
 from __future__ import annotations
 
@@ -68,8 +69,8 @@ class CalibrationConfig:
     Attributes:
         onset_n: rise of the total pad force above its recent level that marks a
             landing, N (a landing presses a few N; ghost touches stay below ~0.3 N).
-        quiet_s: before a landing the force must have stayed within ``onset_n / 2`` of
-            its median for this long, s (a pad relaxing after a press drifts ~1 N).
+        quiet_s: before a landing the force must have stayed below its median +
+            ``onset_n / 2`` (+ 3 noise sigmas) for this long, s.
         max_latency_ms: largest |latency difference| to tactile searched, ms (a rig's
             devices lag by 0-120 ms each, so +/-150 ms covers any pair).
         fit_before_ms, fit_after_ms: the knee fit's window around the coarse knee, ms
@@ -88,7 +89,7 @@ class CalibrationConfig:
     fit_after_ms: float = 60.0
     stop_travel_m: float = 0.015
     min_events: int = 3
-    max_ci_ms: float = 6.0
+    max_ci_ms: float = 12.0
     bootstrap: int = 2000
     ci: float = 0.95
     seed: int = 0
@@ -103,9 +104,9 @@ class CalibrationConfig:
 
 
 # --------------------------------------------------------------------------- knees
-SETTLE_MS = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 13.0, 16.0)
+SETTLE_MS = (0.0, 1.0, 2.0, 3.0, 4.0)
 """Settling times tried by :func:`fit_knee` (ms): a fingertip or hand stopped by the table
-comes to rest over a few ms (pad compression), not instantly."""
+comes to rest within a few ms (the pads compress by a fraction of a millimetre)."""
 
 
 def fit_knee(t: np.ndarray, y: np.ndarray, lo: float, hi: float, step: float = 0.1,
@@ -205,9 +206,8 @@ def onset_fits(t_end_ms: np.ndarray, n_samples: np.ndarray, mean: np.ndarray, k:
     modelled, on a constant baseline, as ``S min((t - t0)/R, 1) + F (1 - e^{-(t - t0)/T})``
     for t > t0: the pads' first load S, taken over R ms as the landing is stopped, then a
     settling by F (> 0: the press builds up; < 0: an impact relaxes) with time constant
-    T. Linear in (baseline, S, F); t0 is searched in 0.1 ms steps over frame k and the
-    ~4 ms before it (an earlier landing would have loaded frame k-1 clearly), on frames
-    k-3 .. k+after. The shape (R, T) is not free per landing: it is a property of the
+    T. Linear in (baseline, S, F); t0 is searched in 0.1 ms steps over frames k-1 and k
+    (the detection may miss a frame loaded for its last ms only), on frames k-3 .. k+after. The shape (R, T) is not free per landing: it is a property of the
     pads and the motion, shared by all landings of a kind (:func:`find_events` picks it
     by the summed residual), which pins the shape and so the instant.
 
@@ -222,7 +222,7 @@ def onset_fits(t_end_ms: np.ndarray, n_samples: np.ndarray, mean: np.ndarray, k:
     s = np.concatenate([t_end_ms[i] - step_ms * np.arange(int(n_samples[i]))[::-1] for i in range(lo, hi)])
     fr = np.concatenate([np.full(int(n_samples[i]), i - lo) for i in range(lo, hi)])
     avg = (fr[:, None] == np.arange(n_fr)[None, :]) / np.bincount(fr, minlength=n_fr)[None, :].astype(np.float64)
-    t0s = np.arange(t_end_ms[k - 1] - 4.0, t_end_ms[k] + 0.05, 0.1)
+    t0s = np.arange(t_end_ms[k - 2], t_end_ms[k] + 0.05, 0.1)
     d = s[None, :] - t0s[:, None]  # (K0, n)
     pos = np.maximum(d, 0.0)
     on = (d > 0).astype(np.float64)
@@ -244,6 +244,24 @@ def onset_fits(t_end_ms: np.ndarray, n_samples: np.ndarray, mean: np.ndarray, k:
     return t0.reshape(-1), sse_best.reshape(-1)
 
 
+def image_motion(jpeg: Sequence[bytes]) -> np.ndarray:
+    """(M,) mean optical-flow magnitude (px) from frame k-1 to frame k (0 for the first
+    and undecodable frames). Dense flow (Farneback) grows in proportion to the image
+    displacement, unlike a frame difference, which saturates: a frame interval cut short
+    by the stop then counts for its true share of the motion."""
+    import cv2
+
+    out = np.zeros(len(jpeg))
+    prev = None
+    for k, data in enumerate(jpeg):  # one decode per frame is the unavoidable cost
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data is not None and len(data) else None
+        if img is not None and prev is not None and prev.shape == img.shape:
+            flow = cv2.calcOpticalFlowFarneback(prev, img, None, 0.5, 2, 9, 3, 5, 1.1, 0)
+            out[k] = float(np.linalg.norm(flow, axis=2).mean())
+        prev = img
+    return out
+
+
 # --------------------------------------------------------------------------- events
 @dataclass
 class Event:
@@ -263,18 +281,22 @@ def _stamps(episode: Episode) -> dict[str, np.ndarray]:
             for s, a in episode.streams.items() if s in STREAMS and len(a)}
 
 
-def drift_ppm(episode: Episode) -> dict[str, float]:
+def drift_ppm(episode: Episode) -> dict[str, tuple[float, float]]:
     """Per stream with device stamps: how fast its device clock runs against the host
-    clock, ppm (+ = fast), from the slope of the clock line host = a * device + b."""
+    clock, ppm (+ = fast), from the slope a of the clock line host = a * device + b
+    (drift = 1/a - 1), and its standard error (ppm; host jitter over a short recording
+    leaves a few ppm).
+
+    Returns: stream -> (drift ppm, standard error ppm).
+    """
     out = {}
-    fitted = _stamps(episode)
     for s, a in episode.streams.items():
-        if s in fitted and a.device_ns is not None and len(a) >= 3:
+        if s in STREAMS and a.device_ns is not None and len(a) >= 10:
             dev = (np.asarray(a.device_ns, np.int64) - int(a.device_ns[0])).astype(np.float64)
-            host = (fitted[s] - int(fitted[s][0])).astype(np.float64)
+            host = (np.asarray(a.host_ns, np.int64) - int(a.host_ns[0])).astype(np.float64)
             if np.ptp(dev) > 0:
-                slope = np.polyfit(dev, host, 1)[0]
-                out[s] = round(float((1.0 / slope - 1.0) * 1e6), 3)
+                (slope, _), cov = np.polyfit(dev, host, 1, cov=True)
+                out[s] = (round(float((1.0 / slope - 1.0) * 1e6), 3), round(float(np.sqrt(cov[0, 0]) * 1e6), 3))
     return out
 
 
@@ -309,8 +331,8 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
     while k < total.size:
         prev = total[k - quiet_n:k]
         base = float(np.median(prev))
-        if total[k] - base > cfg.onset_n and prev.max() - base < 0.5 * cfg.onset_n:
-            noise = 1.4826 * float(np.median(np.abs(prev - base))) + 1e-3
+        noise = 1.4826 * float(np.median(np.abs(prev - base))) + 1e-3
+        if total[k] - base > cfg.onset_n and prev.max() - base < 0.5 * cfg.onset_n + 3 * noise:
             first = k
             while first > k - 3 and total[first - 1] - base > 4 * noise:
                 first -= 1
@@ -327,10 +349,8 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
     cam = episode.streams.get("camera")
     cam_motion = None
     if cam is not None and "camera" in ms and "jpeg" in cam.fields and len(cam) > 10:
-        from .sync import _camera_motion
-
         co = np.argsort(ms["camera"], kind="stable")
-        motion = np.nan_to_num(_camera_motion(np.asarray(cam.fields["jpeg"], object)[co]), nan=0.0)
+        motion = image_motion(np.asarray(cam.fields["jpeg"], object)[co])
         cam_motion = (ms["camera"][co], np.cumsum(motion))  # accumulated image motion: position-like
     if pose is not None and "pose" in ms:
         po = np.argsort(ms["pose"], kind="stable")
@@ -408,7 +428,7 @@ def estimate(episodes: Sequence[Episode], config: CalibrationConfig | None = Non
     cfg = config or CalibrationConfig()
     events: list[Event] = []
     reasons: list[str] = []
-    drift: dict[str, list[float]] = {}
+    drift: dict[str, list[tuple[float, float]]] = {}
     present: set[str] = set()
     for ep in episodes:
         ev, diag = find_events(ep, cfg)
@@ -452,7 +472,8 @@ def estimate(episodes: Sequence[Episode], config: CalibrationConfig | None = Non
         "reference": REFERENCE,
         "latency_ns": latency_ns,
         "streams": streams,
-        "drift_ppm": {s: round(float(np.median(v)), 3) for s, v in drift.items()},
+        "drift_ppm": {s: round(float(np.median([d for d, _ in v])), 3) for s, v in drift.items()},
+        "drift_se_ppm": {s: round(float(np.median([e for _, e in v])), 3) for s, v in drift.items()},
         "events": {"taps": sum(e.kind == "tap" for e in events), "wrist_stops": sum(e.kind == "stop" for e in events),
                    "skipped": reasons},
         "sources": [str(ep.path) for ep in episodes],
