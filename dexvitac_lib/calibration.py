@@ -78,7 +78,8 @@ class CalibrationConfig:
         stop_travel_m: a landing whose wrist travelled more than this (m) in the 400 ms
             around it is a wrist stop (they come down ~4 cm), else a tap.
         min_events: fewest usable events per stream.
-        max_ci_ms: widest accepted confidence interval, ms.
+        max_ci_ms: widest accepted confidence interval, ms (a few to a dozen events per
+            stream give intervals of a few ms; wider means the events disagree).
         bootstrap: bootstrap resamples; ci: interval coverage; seed: bootstrap seed.
     """
 
@@ -304,8 +305,9 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
     """Every landing in a calibration recording, with each stream's knee time.
 
     Returns:
-        (events, diagnostics {"onsets": n, "reasons": [...]}): events whose tactile knee
-        could not be fitted are left out (reasons say why).
+        (events, diagnostics {"onsets": n, "reasons": [...], "onset_shapes": the pads'
+        loading shape per kind, "t0_ns": the host time the knees count from}): events
+        whose tactile onset could not be fitted are left out (reasons say why).
     """
     cfg = config or CalibrationConfig()
     tac = episode.streams.get(REFERENCE)
@@ -337,9 +339,7 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
             while first > k - 3 and total[first - 1] - base > 4 * noise:
                 first -= 1
             onsets.append(first)
-            k += quiet_n  # one landing, one onset
-            while k < total.size and total[k] - base > 0.5 * cfg.onset_n:
-                k += 1
+            k += quiet_n  # one landing, one onset; the pads' baseline may come back shifted
         k += 1
     reasons: list[str] = []
     events: list[Event] = []
@@ -403,7 +403,7 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
             shapes[kind] = {"ramp_ms": float(ONSET_SHAPES[j][0]), "tau_ms": float(ONSET_SHAPES[j][1])}
             for i in idx:
                 events[i].knees_ms[REFERENCE] = float(onset_by_event[i][0][j])
-    return events, {"onsets": len(onsets), "reasons": reasons, "onset_shapes": shapes}
+    return events, {"onsets": len(onsets), "reasons": reasons, "onset_shapes": shapes, "t0_ns": t0}
 
 
 # --------------------------------------------------------------------------- estimate
@@ -545,3 +545,39 @@ def format_calibration(doc: dict[str, Any]) -> str:
     if doc["drift_ppm"]:
         lines.append("clock drift vs host (ppm): " + ", ".join(f"{s} {v:+.1f}" for s, v in doc["drift_ppm"].items()))
     return "\n".join(lines)
+
+
+def compare_alignment(bag_dir: str | Path, latency_ns: dict[str, int]):
+    """Alignment error of one (held-out, simulated) episode against its ground truth,
+    without and with a rig calibration.
+
+    Methods: ``paper`` (the paper's rule on host stamps), ``paper+calibration`` (the
+    rule on stamps minus the calibrated latencies) and ``offset+calibration`` (clock-line
+    de-jittered stamps minus the calibrated latencies, nearest match).
+
+    Returns:
+        (table: one row per method x stream with mean / p95 / max |error| ms and
+        unmatched anchors, {method: {stream: (N,) signed errors ms}} for histograms).
+    """
+    import pandas as pd
+
+    from . import sync
+    from .bag import read_episode
+    from .truth import read_truth
+
+    ep, tr = read_episode(bag_dir), read_truth(bag_dir)
+    if tr is None:
+        raise RecordingError(bag_dir, "no ground truth (truth.parquet): only a simulated episode can be scored")
+    cfg = sync.SyncConfig(latency_ns=dict(latency_ns))
+    results = {"paper": sync.align(ep, "paper", truth=tr), "paper+calibration": sync.align(ep, "paper", cfg, tr),
+               "offset+calibration": sync.align(ep, "offset", cfg, tr)}
+    rows, errors = [], {}
+    for name, res in results.items():
+        errors[name] = {s: e / 1e6 for s, e in sync.match_errors(res, ep, tr).items()}
+        for s in sync.MATCHED:
+            st = res.report["streams"][s]
+            e = st.get("abs_error_ms")
+            if e:
+                rows.append({"method": name, "stream": s, "mean_ms": e["mean"], "p95_ms": e["p95"], "max_ms": e["max"],
+                             "unmatched": st["unmatched"]})
+    return pd.DataFrame(rows).set_index(["method", "stream"]), errors

@@ -19,7 +19,6 @@ from dexvitac_lib.sim.tasks import RECORDABLE, TASKS
 from dexvitac_lib.truth import read_truth
 
 HALF_FRAME_MS = 1e3 / 120
-CYCLES_S = 0.5 + 2 * 4.8  # two cycles of the routine: 4 wrist stops, 8 taps
 
 
 def random_rig(seed: int) -> RigConfig:
@@ -44,7 +43,7 @@ def rigs(tmp_path_factory):
     for seed in (11, 12):
         root = tmp_path_factory.mktemp(f"rig{seed}")
         cfg = random_rig(seed)
-        run_episode("calibration", seed, root / "cal", camera=False, duration_s=CYCLES_S, config=cfg)
+        run_episode("calibration", seed, root / "cal", camera=False, config=cfg)  # 6 wrist stops, 12 taps
         run_episode("pipetting", seed, root / "held_out", camera=False, duration_s=3.0, config=cfg)
         out.append((root, cfg))
     return out
