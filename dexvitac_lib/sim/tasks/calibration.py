@@ -28,12 +28,13 @@ from typing import Any
 import numpy as np
 
 from ...errors import ConfigError
+from ..human_hand import HUMAN_JOINTS
 from .base import TABLE_TOP_Z, HandCommand, Task, make_box, quat_from_euler
 
 TAP_FINGERS = ("index", "middle", "ring", "little")
 _FINGER_INDEX = {"thumb": 0, "index": 1, "middle": 2, "ring": 3, "little": 4}
-_MCP = {"index": 5, "middle": 9, "ring": 13, "little": 17}  # HUMAN_JOINTS positions of the MCP flexion
-_PIP = {f: j + 1 for f, j in _MCP.items()}
+_MCP = {f: HUMAN_JOINTS.index(f"{f}_mcp_flex") for f in TAP_FINGERS}
+_PIP = {f: HUMAN_JOINTS.index(f"{f}_pip") for f in TAP_FINGERS}
 PITCH_RAD = 0.3
 """Hand pitched 17 deg fingertips-down: the long fingers' pads are the lowest points."""
 THUMB_TUCK_RAD = (0.0, 0.8, 0.5, 0.3)
@@ -49,11 +50,12 @@ REST_PRESS_M = 0.0005
 landed (the pads take a couple of newtons and the hand stops where it landed)."""
 MAT_SQUARES = 8
 MAT_SQUARE_M = 0.03
+"""An 8 x 8 checkerboard of 3 cm squares (24 cm), as printed camera calibration targets are."""
 MAT_CENTRE_XY = (0.3, 0.0)
 
 
 class Calibration(Task):
-    """Fingertip taps then wrist stops on a checkerboard mat (see the module doc).
+    """Wrist stops and fingertip taps on a checkerboard mat (see the module doc).
 
     Args:
         rng, operator, nominal_duration_s: as :class:`~.base.Task` (the duration is
