@@ -78,8 +78,9 @@ class CalibrationConfig:
         stop_travel_m: a landing whose wrist travelled more than this (m) in the 400 ms
             around it is a wrist stop (they come down ~4 cm), else a tap.
         min_events: fewest usable events per stream.
-        max_ci_ms: widest accepted confidence interval, ms (a few to a dozen events per
-            stream give intervals of a few ms; wider means the events disagree).
+        max_ci_ms: widest accepted confidence interval, ms. A landing's sub-frame
+            tactile onset is uncertain by a few ms, so 6-12 events give intervals of
+            5-15 ms; wider means the events disagree (a routine not performed as asked).
         bootstrap: bootstrap resamples; ci: interval coverage; seed: bootstrap seed.
     """
 
@@ -90,7 +91,7 @@ class CalibrationConfig:
     fit_after_ms: float = 60.0
     stop_travel_m: float = 0.015
     min_events: int = 3
-    max_ci_ms: float = 12.0
+    max_ci_ms: float = 20.0
     bootstrap: int = 2000
     ci: float = 0.95
     seed: int = 0
