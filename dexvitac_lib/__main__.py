@@ -60,6 +60,7 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
                    help="simulated rig: fisheye image size in pixels (default 224 224)")
     p.add_argument("--jpeg-quality", type=int, default=None, help="simulated rig: camera JPEG quality 1-100 (default 90)")
     p.add_argument("--operators", nargs="+", default=None, help="simulated rig: operator names, taking turns")
+    p.add_argument("--workers", type=int, default=1, help="simulated rig: episodes simulated in parallel processes")
 
     def run(args: argparse.Namespace) -> int:
         from .session import demos_per_hour
@@ -75,6 +76,7 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
                 from .sim.rig import RigConfig
 
                 kw["config"] = RigConfig(jpeg_quality=args.jpeg_quality)
+            kw["workers"] = args.workers
             session = collect_session(args.task, args.episodes, args.seed, args.out, camera=not args.no_camera, **kw)
         else:
             from .record import collect_synthetic

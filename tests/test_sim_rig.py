@@ -183,3 +183,37 @@ def test_collect_several_tasks_task_by_task(tmp_path):
         task_list(["fruit", "juggling"])
     with pytest.raises(ConfigError, match="episodes"):
         collect_session("fruit", 0, 0, tmp_path / "t", progress=False)
+
+
+def test_collect_with_two_workers_writes_the_same_session(tmp_path):
+    """Episodes are simulated in worker processes and written in plan order: the session
+    is byte for byte the one a single process writes."""
+    kw = dict(camera=False, duration_s=0.3, progress=False)
+    collect_session(TASK, 2, 4, tmp_path / "one", **kw)
+    collect_session(TASK, 2, 4, tmp_path / "two", workers=2, **kw)
+    assert files(tmp_path / "one") == files(tmp_path / "two")
+    with pytest.raises(ConfigError, match="workers"):
+        collect_session(TASK, 1, 4, tmp_path / "bad", workers=0, **kw)
+
+
+def test_sidecar_scene_rebuilds_the_episode_without_redrawing(episodes):
+    """The sidecar's scene alone (no seed) gives the same task: hidden parameters, object
+    placements, hand start pose."""
+    from dexvitac_lib.sim.rig import rebuild_scene, scene_from_episode
+
+    a = episodes[0]
+    scene = scene_from_episode(a.bag_dir)
+    assert scene["task"] == TASK and scene["library_version"] and scene["start"]["t265"]["pos"]
+    c = world.connect()
+    try:
+        hand = HumanHand(c)
+        task = rebuild_scene(a.bag_dir, c, hand)
+        assert task.hidden == a.hidden
+        drawn = TASKS[TASK](np.random.default_rng(0))  # another seed's scene differs...
+        assert not np.allclose(drawn.bulb_pos, task.bulb_pos)
+        assert np.allclose(task.bulb_pos, scene["objects"]["bulb_pos"])  # ...the rebuilt one is the recorded one
+        assert np.allclose(hand.wrist_pose()[0], scene["start"]["hand"]["wrist_pos"], atol=1e-9)
+    finally:
+        world.disconnect(c)
+    with pytest.raises(RecordingError, match="scene"):
+        scene_from_episode({"task": TASK})

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
@@ -28,7 +29,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..session import EpisodeRecord, Session
-from .rig import SIM_EPOCH_NS, RigConfig, run_episode
+from .rig import SIM_EPOCH_NS, RigConfig, SimulatedEpisode, simulate_episode, write_episode
 
 RESET_MEDIAN_S = 4.5
 RESET_SIGMA = 0.35
@@ -65,7 +66,7 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
                     camera: bool = True, camera_size: tuple[int, int] = (224, 224),
                     operators: Sequence[str] = ("op1", "op2"), environment: str = "sim_lab",
                     progress: bool = True, duration_s: float | None = None,
-                    config: RigConfig | None = None) -> Session:
+                    config: RigConfig | None = None, workers: int = 1) -> Session:
     """Record a session of simulated demonstrations.
 
     Args:
@@ -80,6 +81,9 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
         progress: show a tqdm progress bar.
         duration_s: cut every episode at this many simulated seconds (None: full demos).
         config: sensor models for every episode.
+        workers: episodes simulated at once, in that many processes (1: in this one).
+            Each episode depends on its seed alone and the session writes them in plan
+            order, so the session is the same for any number of workers.
     Returns:
         the saved :class:`~dexvitac_lib.session.Session` (``session.json`` is rewritten
         after every episode, so an interrupted session keeps what it recorded).
@@ -87,6 +91,8 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
     from tqdm import tqdm
 
     names = task_list(task)
+    if int(workers) < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     if int(episodes) < 1:
         raise ConfigError(f"episodes must be >= 1, got {episodes}")
     operators = list(operators)
@@ -103,25 +109,38 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
     timing = np.random.default_rng([int(seed), zlib.crc32(b"session-timing")])
     clock_ns = SIM_EPOCH_NS
     plan = [(t, i) for t in names for i in range(int(episodes))]
+    jobs = [(name, episode_seed(seed, name, i), camera, (width, height), operators[i % len(operators)], duration_s,
+             config) for name, i in plan]
     bar = tqdm(plan, desc="collect", unit="ep", disable=not progress)
     n_ok = 0
-    for k, (name, i) in enumerate(bar):
-        if k > 0:
-            gap = timing.uniform(*TASK_SWITCH_S) if name != plan[k - 1][0] else reset_time_s(timing)
-            clock_ns += int(round(gap * _NS))
-        episode_id = f"{name}_{i:04d}"
-        operator = operators[i % len(operators)]
-        result = run_episode(name, episode_seed(seed, name, i), session.root / episode_id, camera=camera,
-                             camera_size=(width, height), operator=operator, duration_s=duration_s,
-                             start_ns=clock_ns, config=config)
-        end_ns = clock_ns + int(round(result.duration_s * _NS))
-        session.add(EpisodeRecord(
-            episode_id=episode_id, task=name, environment=environment, operator=operator,
-            start_ns=clock_ns, end_ns=end_ns, duration_s=result.duration_s,
-            outcome="success" if result.success else "failure", path=episode_id))
-        session.save()
-        n_ok += result.success
-        bar.set_postfix(task=name, success=f"{n_ok}/{k + 1}")
-        clock_ns = end_ns
+    pool = ProcessPoolExecutor(max_workers=int(workers)) if int(workers) > 1 and len(jobs) > 1 else None
+    try:
+        sims = pool.map(_simulate_job, jobs) if pool is not None else map(_simulate_job, jobs)
+        for k, ((name, i), sim) in enumerate(zip(plan, sims)):
+            if k > 0:
+                gap = timing.uniform(*TASK_SWITCH_S) if name != plan[k - 1][0] else reset_time_s(timing)
+                clock_ns += int(round(gap * _NS))
+            episode_id = f"{name}_{i:04d}"
+            result = write_episode(sim, session.root / episode_id, start_ns=clock_ns)
+            end_ns = clock_ns + int(round(result.duration_s * _NS))
+            session.add(EpisodeRecord(
+                episode_id=episode_id, task=name, environment=environment, operator=sim.operator,
+                start_ns=clock_ns, end_ns=end_ns, duration_s=result.duration_s,
+                outcome="success" if result.success else "failure", path=episode_id))
+            session.save()
+            n_ok += result.success
+            bar.update()
+            bar.set_postfix(task=name, success=f"{n_ok}/{k + 1}")
+            clock_ns = end_ns
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     bar.close()
     return session
+
+
+def _simulate_job(job: tuple) -> SimulatedEpisode:
+    """One planned episode's simulation (a module-level function: it runs in a worker)."""
+    name, seed, camera, size, operator, duration_s, config = job
+    return simulate_episode(name, seed, camera=camera, camera_size=size, operator=operator, duration_s=duration_s,
+                            config=config)

@@ -50,7 +50,7 @@ from .sensors import (
     DEFAULT_CLOCKS, ClockConfig, GloveCalibration, GloveConfig, GloveModel, SensorClock, Stamps,
     T265Config, T265Model,
 )
-from .tactile import TactileSensorConfig, TactileSensorModel, hand_pressure
+from .tactile import HandPads, TactileSensorConfig, TactileSensorModel
 from .tasks import TASKS
 from .tasks.base import OPERATORS
 
@@ -193,17 +193,50 @@ def run_episode(task_name: str, seed: int, bag_dir: str | Path, *, camera: bool 
         exists already.
     """
     wall0 = time.perf_counter()
+    if Path(bag_dir).exists():
+        raise RecordingError(Path(bag_dir), "already exists; an episode bag is never overwritten")
+    sim = simulate_episode(task_name, seed, camera=camera, camera_size=camera_size, operator=operator,
+                           duration_s=duration_s, config=config)
+    result = write_episode(sim, bag_dir, start_ns)
+    result.wall_s = time.perf_counter() - wall0
+    return result
+
+
+@dataclass
+class SimulatedEpisode:
+    """One episode simulated but not yet written (picklable: a worker process makes it,
+    the session writes it). Host stamps are relative to a host epoch of 0; the session
+    clock is added by :func:`write_episode`."""
+
+    task: str
+    seed: int
+    operator: str
+    success: bool
+    reason: str
+    hidden: dict[str, Any]
+    scene: dict[str, Any]
+    operator_style: dict[str, Any]
+    camera_size: tuple[int, int] | None
+    stamps: dict[str, Stamps]
+    clocks: dict[str, SensorClock]
+    samples: dict[str, list[Sample]]
+    record: "_SimRecord"
+    wall_s: float = 0.0
+
+
+def simulate_episode(task_name: str, seed: int, *, camera: bool = True, camera_size: tuple[int, int] = (224, 224),
+                     operator: str | None = None, duration_s: float | None = None,
+                     config: RigConfig | None = None) -> SimulatedEpisode:
+    """The physics and sensor models of :func:`run_episode`, without writing anything
+    (same arguments)."""
+    wall0 = time.perf_counter()
     cfg = config or RigConfig()
-    bag_dir = Path(bag_dir)
     seed = int(seed)
     if duration_s is not None and not duration_s > 0:
         raise ConfigError(f"duration_s must be > 0, got {duration_s}")
     width, height = (int(v) for v in camera_size)
     if camera and (width < 16 or height < 16):
         raise ConfigError(f"camera_size must be at least 16x16 px, got {camera_size}")
-    if bag_dir.exists():
-        raise RecordingError(bag_dir, "already exists; an episode bag is never overwritten")
-    host_epoch = SIM_EPOCH_NS if start_ns is None else int(start_ns)
 
     task = _make_task(task_name, _rng(seed, "task"), operator)
     operator = task.operator.name
@@ -212,7 +245,7 @@ def run_episode(task_name: str, seed: int, bag_dir: str | Path, *, camera: bool 
     n_max = int(math.ceil(limit_s * _NS / dt_ns))
 
     streams = [s for s in STREAM_NAMES if camera or s != "camera"]
-    clocks = {s: SensorClock(cfg.clocks[s], _rng(seed, f"clock:{s}"), host_epoch) for s in streams}
+    clocks = {s: SensorClock(cfg.clocks[s], _rng(seed, f"clock:{s}"), 0) for s in streams}
     # Sample schedules on the physics grid for the longest the episode can last; the
     # stamps (and drops) are drawn up front so that a frame that will be lost is never
     # rendered. Schedules start after the first step (a sample sees a stepped world).
@@ -226,6 +259,7 @@ def run_episode(task_name: str, seed: int, bag_dir: str | Path, *, camera: bool 
     try:
         hand = HumanHand(client, HandParams())
         task.build(client, hand)
+        start = _start_poses(hand)
         # The board has been powered for its clock's uptime (warm-up mostly behind it).
         board = TactileSensorModel(cfg.tactile, _rng(seed, "tactile"), t0_ns=-clocks["tactile"].device_epoch_ns)
         cam = FisheyeCamera(intr) if camera else None
@@ -240,19 +274,38 @@ def run_episode(task_name: str, seed: int, bag_dir: str | Path, *, camera: bool 
     ergo, _held = glove_model.measure(np.array(sim.glove_q).reshape(-1, 20), stamps["glove"].t_true_ns)
     odo = T265Model(cfg.t265, _rng(seed, "pose")).measure(
         np.array(sim.pose_pos).reshape(-1, 3), np.array(sim.pose_quat).reshape(-1, 4), stamps["pose"].t_true_ns)
+    from .. import __version__
 
-    samples = _samples(stamps, sim, ergo, odo)
-    stats = record.record_offline([_SampleList(s, samples[s]) for s in streams], bag_dir, intr)
-    _write_truth(bag_dir, stamps, sim)
-
-    duration = sim.end_ns / _NS
-    result = EpisodeResult(
+    scene = {**task.scene(), "start": _jsonable(start), "library_version": __version__,
+             "pybullet_api_version": int(p.getAPIVersion())}
+    return SimulatedEpisode(
         task=task_name, seed=seed, operator=operator, success=bool(success), reason=str(reason),
-        hidden=_jsonable(task.hidden), duration_s=duration,
+        hidden=_jsonable(task.hidden), scene=_jsonable(scene), operator_style=asdict(task.operator),
+        camera_size=(width, height) if camera else None, stamps=stamps, clocks=clocks,
+        samples=_samples(stamps, sim, ergo, odo), record=sim, wall_s=time.perf_counter() - wall0)
+
+
+def write_episode(sim: SimulatedEpisode, bag_dir: str | Path, start_ns: int | None = None) -> EpisodeResult:
+    """Record a :class:`SimulatedEpisode` into ``bag_dir`` (which must not exist) with the
+    host clock at ``start_ns`` at its start (None: ``SIM_EPOCH_NS``)."""
+    bag_dir = Path(bag_dir)
+    if bag_dir.exists():
+        raise RecordingError(bag_dir, "already exists; an episode bag is never overwritten")
+    host_epoch = SIM_EPOCH_NS if start_ns is None else int(start_ns)
+    stamps = {s: Stamps(st.t_true_ns, st.host_ns + host_epoch, st.device_ns, st.dropped) for s, st in sim.stamps.items()}
+    for c in sim.clocks.values():
+        c.host_epoch_ns = host_epoch
+    streams = list(stamps)
+    samples = {s: [replace(x, host_ns=x.host_ns + host_epoch) for x in sim.samples[s]] for s in streams}
+    intr = FisheyeIntrinsics.equidistant(*sim.camera_size) if sim.camera_size else None
+    stats = record.record_offline([_SampleList(s, samples[s]) for s in streams], bag_dir, intr)
+    _write_truth(bag_dir, stamps, sim.record)
+    result = EpisodeResult(
+        task=sim.task, seed=sim.seed, operator=sim.operator, success=sim.success, reason=sim.reason,
+        hidden=sim.hidden, duration_s=sim.record.end_ns / _NS,
         counts={s: int(stats.counts.get(s, 0)) for s in streams},
-        dropped={s: int(stamps[s].dropped.sum()) for s in streams}, bag_dir=bag_dir)
-    _write_sidecar(bag_dir, result, task, clocks, camera_size if camera else None)
-    result.wall_s = time.perf_counter() - wall0
+        dropped={s: int(stamps[s].dropped.sum()) for s in streams}, bag_dir=bag_dir, wall_s=sim.wall_s)
+    _write_sidecar(bag_dir, result, sim)
     return result
 
 
@@ -281,6 +334,9 @@ def _simulate(client: int, task, hand: HumanHand, board: TactileSensorModel, cam
     acc_force = np.zeros((len(hand.pad_link),) + board.bias_counts.shape[1:])
     acc_n = 0
     acc_contact = np.zeros(len(hand.pad_link), bool)
+    # the forces every step; where they land on the taxels (the ray casts) refreshed every
+    # 4 ms or at once when what touches a pad changes (a press moves < 0.1 mm in 4 ms)
+    pads = HandPads(client, hand, refresh_every=4)
 
     def is_due(s: str, t: int) -> bool:
         return s in due and nxt[s] < due[s].size and due[s][nxt[s]] == t
@@ -294,7 +350,7 @@ def _simulate(client: int, task, hand: HumanHand, board: TactileSensorModel, cam
         t_s = t_ns / _NS
         task.on_step(client, t_s)
 
-        force = hand_pressure(client, hand)
+        force = pads.pressure()
         touch = force.sum(axis=(1, 2))  # what the person feels: the true normal force
         board.sample(force, t_ns)
         acc_force += force
@@ -379,13 +435,68 @@ def _jsonable(obj):
     return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
 
 
-def _write_sidecar(bag_dir: Path, result: EpisodeResult, task, clocks: dict[str, SensorClock],
-                   camera_size) -> None:
-    """sim_episode.json: what generated the episode, and the clocks' true parameters."""
+def _start_poses(hand: HumanHand) -> dict[str, Any]:
+    """The hand's start (wrist pose, joints) and the T265 mount's, world frame."""
+    wp, wq = hand.wrist_pose()
+    tp, tq = hand.t265_mount_pose()
+    return {"hand": {"wrist_pos": wp, "wrist_quat": wq, "joints": hand.joint_angles()},
+            "t265": {"pos": tp, "quat": tq}}
+
+
+def scene_from_episode(bag_dir_or_sidecar: str | Path | dict) -> dict[str, Any]:
+    """The scene recorded in an episode's ``sim_episode.json`` (a folder, the file, or
+    the loaded dict): ``Task.scene()`` plus ``start`` (hand and T265 start poses) and the
+    versions that made it. Raises RecordingError if the sidecar has no scene (recorded
+    before scenes were written) or cannot be read."""
+    if isinstance(bag_dir_or_sidecar, dict):
+        doc, where = bag_dir_or_sidecar, Path(SIDECAR_FILE)
+    else:
+        where = Path(bag_dir_or_sidecar)
+        where = where / SIDECAR_FILE if where.is_dir() else where
+        try:
+            doc = json.loads(where.read_text())
+        except (OSError, ValueError) as exc:
+            raise RecordingError(where, f"no readable simulated-episode sidecar ({exc.__class__.__name__})") from None
+    scene = doc.get("scene")
+    if not isinstance(scene, dict):
+        raise RecordingError(where, "has no 'scene' (recorded by an older rig): re-record the episode")
+    return scene
+
+
+def rebuild_scene(sim_episode: str | Path | dict, client: int, hand=None, *, blind: bool = False):
+    """Build an episode's recorded scene into ``client``, from the recorded values alone
+    (no random draws): the Task (hidden parameters, object placements, operator) is
+    returned built; with ``hand`` the demonstrator is planned too and the hand is put at
+    the recorded start pose.
+
+    Args:
+        sim_episode: an episode folder, its ``sim_episode.json``, the loaded sidecar or
+            its ``scene`` dict.
+        client: a PyBullet client from :func:`world.connect`.
+        hand: a HumanHand in ``client`` (None: the scene only, e.g. for a robot).
+        blind: build the blind demonstrator (see ``Task``).
+    """
+    from .tasks.base import Task
+
+    scene = sim_episode if isinstance(sim_episode, dict) and "objects" in sim_episode \
+        else scene_from_episode(sim_episode)
+    task = Task.from_scene(scene, blind=blind)
+    task.build(client, hand)
+    if hand is not None and "start" in scene:
+        h = scene["start"]["hand"]
+        hand.reset(pos=h["wrist_pos"], quat=h["wrist_quat"], q=h["joints"])
+    return task
+
+
+def _write_sidecar(bag_dir: Path, result: EpisodeResult, sim: SimulatedEpisode) -> None:
+    """sim_episode.json: what generated the episode (with the scene, enough to rebuild it
+    without re-drawing), and the clocks' true parameters."""
+    clocks, camera_size = sim.clocks, sim.camera_size
     doc = {
+        "scene": sim.scene,
         "simulated": True,
         "task": result.task, "seed": result.seed, "operator": result.operator,
-        "operator_style": asdict(task.operator),
+        "operator_style": sim.operator_style,
         "success": result.success, "reason": result.reason, "hidden": result.hidden,
         "duration_s": result.duration_s, "counts": result.counts, "dropped": result.dropped,
         "camera_size": list(camera_size) if camera_size else None,

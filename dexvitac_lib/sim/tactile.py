@@ -258,6 +258,20 @@ def hand_pressure(client: int, hand, geometry: PadGeometry = DEFAULT_GEOMETRY) -
     return out
 
 
+def hand_touch(client: int, hand) -> np.ndarray:
+    """(5,) N: the total of :func:`hand_pressure` per pad (what the person feels), without
+    the ray casts that place it on the taxels."""
+    out = np.zeros(len(FINGERS))
+    by_link = _contacts_by_link(client, hand.body)
+    cache: dict = {}
+    for i, f in enumerate(FINGERS):
+        rows = by_link.get(hand.pad_link[f])
+        if rows:
+            per_body = _pad_forces(client, hand.body, hand.pad_link[f], rows, cache)[2]
+            out[i] = sum(v[0] for v in per_body.values())
+    return out
+
+
 class HandPads:
     """:func:`hand_pressure` for a simulation loop: the same forces every step, the
     contact shapes (the rays) refreshed every ``refresh_every`` steps or at once when a

@@ -28,6 +28,21 @@ TABLE_TOP_Z = 0.0
 FORCE_FILTER_TAU_S = 0.02
 """Success checks judge contact forces low-passed over ~20 ms: a rigid-body solver's
 single-step force spikes are not something a bulb, a board or a fruit responds to."""
+POLICY_CAMERA_PX = 96
+"""Image size (px across) a policy sees; what a blind demonstrator may know from the
+camera is stated at this resolution."""
+CAMERA_PIXEL_RAD = math.radians(177.0) / POLICY_CAMERA_PX
+"""Angle one pixel subtends at the policy resolution (177 deg fisheye, equidistant):
+1.84 deg = 32 mrad."""
+CAMERA_POSITION_ERROR_M = 0.5 * CAMERA_PIXEL_RAD * 0.3
+"""sd of a camera estimate of where an object is (m): half a pixel (a centroid or edge
+located to about half a pixel) at the 0.3 m from lens to the work area: 4.8 mm."""
+CAMERA_SIZE_ERROR_M = 0.5 * CAMERA_PIXEL_RAD * 0.15
+"""sd of a camera estimate of an object's width (m) from the hand's close view (0.15 m,
+both edges at the same depth, half a pixel): 2.4 mm."""
+CAMERA_TILT_ERROR_RAD = math.atan2(CAMERA_POSITION_ERROR_M, 0.15)
+"""sd of a camera estimate of a surface's tilt (rad): the position error across a
+15 cm wide board: 1.8 deg."""
 
 
 # --------------------------------------------------------------------------- commands
@@ -120,9 +135,21 @@ class Task(ABC):
     name: ClassVar[str] = ""
     default_duration_s: ClassVar[float] = 10.0
 
+    #: hidden quantities the camera cannot see, name -> (low, high) of their draw: the
+    #: blind demonstrator assumes the mean; the touch-necessity benchmark renders the extremes
+    invisible: ClassVar[dict[str, tuple[float, float]]] = {}
+    #: hidden quantities the camera does see, to its precision (the ``CAMERA_*_ERROR`` sds)
+    seen: ClassVar[dict[str, tuple[float, float]]] = {}
+
     def __init__(self, rng: np.random.Generator, *, operator: Operator | str | None = None,
-                 nominal_duration_s: float | None = None):
+                 nominal_duration_s: float | None = None, blind: bool = False):
         self.rng = rng
+        self.blind = bool(blind)
+        # what a blind demonstrator's camera estimates get wrong: its own generator (a
+        # child of the episode's seed), so a blind episode has the same scene and
+        # demonstrator draws as the touch one
+        seq = getattr(rng.bit_generator, "seed_seq", None)
+        self.vision_rng = np.random.default_rng(seq.spawn(1)[0] if seq is not None else 0)
         self.operator = resolve_operator(operator, rng)
         self.nominal_duration_s = float(nominal_duration_s or self.default_duration_s)
         if not 1.0 <= self.nominal_duration_s <= 120.0:
@@ -132,6 +159,57 @@ class Task(ABC):
         self.client: int | None = None
         self.hand = None
         self.table: int | None = None
+
+    # -- the scene as data
+    #: the attributes drawn in __init__ that build_scene places objects by
+    scene_attributes: ClassVar[tuple[str, ...]] = ()
+
+    def scene_options(self) -> dict[str, Any]:
+        """Constructor options beyond the common ones (e.g. the number of fruits)."""
+        return {}
+
+    def scene(self) -> dict[str, Any]:
+        """Everything :meth:`from_scene` needs to rebuild this episode's scene without
+        drawing a random number: task, operator style, durations, options, hidden
+        parameters and object placements (JSON-able)."""
+        from dataclasses import asdict
+
+        def plain(v):
+            return v.tolist() if isinstance(v, np.ndarray) else v
+
+        return {"task": self.name, "operator_style": asdict(self.operator),
+                "nominal_duration_s": self.nominal_duration_s, "options": self.scene_options(),
+                "hidden": {k: plain(v) for k, v in self.hidden.items()},
+                "objects": {k: plain(getattr(self, k)) for k in self.scene_attributes}}
+
+    @staticmethod
+    def from_scene(scene: dict[str, Any], *, blind: bool = False) -> "Task":
+        """The task of a :meth:`scene` dict (e.g. ``sim_episode.json``'s ``scene``): the
+        same hidden parameters and object placements, not re-drawn. The demonstrator's
+        own draws (made in :meth:`plan`) are not part of a scene.
+
+        Raises:
+            ConfigError: unknown task, or a scene that lacks a key.
+        """
+        from . import TASKS
+
+        missing = [k for k in ("task", "operator_style", "nominal_duration_s", "options", "hidden", "objects")
+                   if k not in scene]
+        if missing:
+            raise ConfigError(f"scene lacks {missing}")
+        cls = TASKS.get(scene["task"])
+        if cls is None:
+            raise ConfigError(f"scene of unknown task {scene['task']!r}; known: {sorted(TASKS)}")
+        absent = [k for k in cls.scene_attributes if k not in scene["objects"]]
+        if absent:
+            raise ConfigError(f"{scene['task']} scene lacks the object placements {absent}")
+        task = cls(np.random.default_rng(0), operator=Operator(**scene["operator_style"]),
+                   nominal_duration_s=scene["nominal_duration_s"], blind=blind, **scene["options"])
+        task.hidden = {k: (list(v) if isinstance(v, list) else v) for k, v in scene["hidden"].items()}
+        for k in cls.scene_attributes:
+            v = scene["objects"][k]
+            setattr(task, k, np.asarray(v, float) if isinstance(v, list) else v)
+        return task
 
     # -- scene
     def build(self, client: int, hand=None) -> None:
@@ -155,7 +233,19 @@ class Task(ABC):
     @abstractmethod
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
         """The scripted human's command at time ``t_s`` given the felt per-finger normal
-        forces ``touch`` ((5,) N, thumb..little)."""
+        forces ``touch`` ((5,) N, thumb..little). A blind task ignores ``touch`` and goes
+        by :meth:`predicted_touch` instead (see :meth:`sense`)."""
+
+    def sense(self, hand, touch: np.ndarray) -> np.ndarray:
+        """What the demonstrator goes by: the felt forces, or (``blind``) the forces its
+        model of the scene predicts from what the camera shows and the prior means of
+        what it cannot show."""
+        return self.predicted_touch(hand) if self.blind else np.asarray(touch, float)
+
+    def predicted_touch(self, hand) -> np.ndarray:
+        """(5,) N: the per-finger forces a blind demonstrator expects for the hand's
+        current pose (the task's model at the prior mean of its invisible quantities)."""
+        raise NotImplementedError(f"{self.name}: no blind model")
 
     # -- success statistics
     @abstractmethod
@@ -402,8 +492,39 @@ class PinchFamily:
         squarely closer than ~3 cm) and grow the family from the widest posture down."""
         key = (hand.params, tuple(fingers), tuple(seps), narrow)
         if key not in cls._cache:
-            cls._cache[key] = cls._build(hand, tuple(fingers), np.asarray(seps, float), narrow)
+            cls._cache[key] = cls._load_or_build(hand, tuple(fingers), np.asarray(seps, float), narrow)
         return cls._cache[key]
+
+    @classmethod
+    def _load_or_build(cls, hand, fingers: tuple[str, ...], seps: np.ndarray, narrow: bool) -> "PinchFamily":
+        """The family from the per-user temp cache (keyed by the hand, the request and
+        this search's code), else searched (seconds) and cached atomically: every episode
+        and worker process of a session would otherwise repeat the same search."""
+        import hashlib
+        import inspect
+        import os
+        import tempfile
+        from dataclasses import asdict
+        from pathlib import Path
+
+        from ..human_hand import human_hand_urdf
+
+        code = inspect.getsource(cls._build) + inspect.getsource(cls._posture) + human_hand_urdf(hand.params)
+        key = repr((sorted(asdict(hand.params).items()), fingers, seps.tolist(), narrow, code))
+        digest = hashlib.sha1(key.encode()).hexdigest()[:16]
+        folder = Path(tempfile.gettempdir()) / f"dexvitac_sim_{getattr(os, 'getuid', lambda: 0)()}"
+        path = folder / f"pinch_family_{digest}.npz"
+        try:
+            with np.load(path) as z:
+                return PinchFamily(z["seps"], z["q"], z["mid"], z["axis"], fingers)
+        except (OSError, KeyError, ValueError):
+            pass
+        fam = cls._build(hand, fingers, seps, narrow)
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f"{path.stem}.{os.getpid()}.tmp.npz"
+        np.savez(tmp, seps=fam.seps, q=fam.q, mid=fam.mid, axis=fam.axis)
+        os.replace(tmp, path)
+        return fam
 
     @staticmethod
     def _posture(x: np.ndarray, fingers: tuple[str, ...]) -> np.ndarray:
@@ -474,13 +595,19 @@ class PinchFamily:
 
     def at(self, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q (20,), mid (3,), axis (3,)) for pad separation ``s`` m (interpolated, clamped)."""
-        s = float(np.clip(s, self.seps[0], self.seps[-1]))
-        i = int(np.clip(np.searchsorted(self.seps, s) - 1, 0, len(self.seps) - 2))
-        w = (s - self.seps[i]) / (self.seps[i + 1] - self.seps[i])
-        q = (1 - w) * self.q[i] + w * self.q[i + 1]
-        mid = (1 - w) * self.mid[i] + w * self.mid[i + 1]
-        ax = (1 - w) * self.axis[i] + w * self.axis[i + 1]
-        return q, mid, ax / np.linalg.norm(ax)
+        seps = self.seps
+        s = min(max(float(s), float(seps[0])), float(seps[-1]))
+        i = min(max(int(np.searchsorted(seps, s)) - 1, 0), len(seps) - 2)
+        w = (s - seps[i]) / (seps[i + 1] - seps[i])
+        q = self.q[i] + w * (self.q[i + 1] - self.q[i])
+        mid = self.mid[i] + w * (self.mid[i + 1] - self.mid[i])
+        ax = self.axis[i] + w * (self.axis[i + 1] - self.axis[i])
+        return q, mid, ax / math.sqrt(float(ax @ ax))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-vector cross product (np.cross costs ~10x more for one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def true_touch(client: int, hand) -> np.ndarray:
@@ -493,6 +620,30 @@ def true_touch(client: int, hand) -> np.ndarray:
         pts = p.getContactPoints(bodyA=hand.body, linkIndexA=hand.pad_link[f], physicsClientId=client)
         out[i] = sum(c[9] for c in pts)
     return out
+
+
+def pinch_prediction(hand, axis: np.ndarray, width_m: float, stiffness_n_m: float,
+                     fingers: tuple[str, ...] = ("index",)) -> np.ndarray:
+    """(5,) N: the squeeze a blind person expects in a two-sided pinch of an object of
+    (seen) width ``width_m`` along ``axis`` (thumb -> fingers, unit): each side presses
+    with ``stiffness_n_m`` times half the overlap of the pads' separation (their actual
+    pose: proprioception, not touch) with the width."""
+    from ...streams import FINGERS
+
+    thumb = hand.pad_frame("thumb")[0]
+    others = np.mean([hand.pad_frame(f)[0] for f in fingers], axis=0)
+    sep = float((others - thumb) @ axis)
+    f = stiffness_n_m * max(0.0, 0.5 * (width_m - sep))
+    out = np.zeros(len(FINGERS))
+    out[0] = f
+    for name in fingers:
+        out[FINGERS.index(name)] = f / len(fingers)
+    return out
+
+
+def series(*stiffness_n_m: float) -> float:
+    """Stiffness of springs in series, N/m."""
+    return 1.0 / sum(1.0 / k for k in stiffness_n_m)
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
@@ -577,14 +728,16 @@ class PinchPose:
     def command(self, target: np.ndarray, axis_world: np.ndarray, forward_world: np.ndarray,
                 s: float, extra_rot: np.ndarray | None = None) -> HandCommand:
         q, mid, ax = self.family.at(s)
-        a = axis_world / np.linalg.norm(axis_world)
-        b = forward_world - (forward_world @ a) * a
-        b /= np.linalg.norm(b)
-        Rw = np.column_stack([a, b, np.cross(a, b)])
+        a = np.asarray(axis_world, float)
+        a = a / math.sqrt(float(a @ a))
+        f = np.asarray(forward_world, float)
+        b = f - (f @ a) * a
+        b = b / math.sqrt(float(b @ b))
+        Rw = np.array([a, b, _cross(a, b)]).T
         a_h = ax
         b_h = np.array([1.0, 0.0, 0.0]) - a_h[0] * a_h
-        b_h /= np.linalg.norm(b_h)
-        Rh = np.column_stack([a_h, b_h, np.cross(a_h, b_h)])
+        b_h = b_h / math.sqrt(float(b_h @ b_h))
+        Rh = np.array([a_h, b_h, _cross(a_h, b_h)]).T
         R = Rw @ Rh.T
         if extra_rot is not None:
             R = extra_rot @ R

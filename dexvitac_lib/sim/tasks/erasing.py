@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from .base import (TABLE_TOP_Z, ForceRegulator, HandCommand, LowPass, Task, Tremor, make_box, matrix_to_quat,
-                   min_jerk, quat_from_euler, quat_to_matrix)
+from ...streams import FINGERS
+from .base import (CAMERA_POSITION_ERROR_M, CAMERA_TILT_ERROR_RAD, TABLE_TOP_Z, ForceRegulator, HandCommand, LowPass,
+                   Task, Tremor, make_box, matrix_to_quat, min_jerk, quat_from_euler, quat_to_matrix)
 
 BOARD_HALF = (0.16, 0.11, 0.01)  # m
 N_INK = 24
@@ -29,6 +30,10 @@ ERASE_RADIUS_M = 0.012
 COVERAGE_REQUIRED = 0.9
 OVERPRESS_S = 0.2
 _WOBBLE_IN_CONTACT = 0.15  # fraction of the wrist wobble along the vertical left while pressing
+FINGER_PRESS_N_M = 500.0
+"""Force per metre one nearly straight finger's pad gives when pressed into the board
+(N/m): the four fingers together measured ~2 kN/m in this hand (pad contact in series
+with the finger joints' servo), the blind demonstrator's model of a press."""
 _PAD_CORNERS = [np.array([sx * 0.0083, sy * 0.0042, 0.0]) for sx in (-1, 1) for sy in (-1, 1)]
 
 
@@ -37,16 +42,16 @@ class Erasing(Task):
 
     name = "erasing"
     default_duration_s = 14.0  # paper, Fig. 7
+    scene_attributes = ("board_xy", "board_yaw", "ink_local")
+    invisible = {"f_lo_n": (1.0, 1.6), "f_hi_n": (7.0, 9.0)}  # hidden, (low, high) of a uniform draw
+    seen = {"board_height_m": (0.035, 0.085), "board_roll_rad": (-0.1, 0.1), "board_pitch_rad": (-0.1, 0.1)}
+    """Hidden but seen, to the camera's precision (``CAMERA_*_ERROR``)."""
 
     def __init__(self, rng: np.random.Generator, **kw: Any):
         super().__init__(rng, **kw)
-        self.hidden = {
-            "board_height_m": float(0.06 + rng.uniform(-0.025, 0.025)),
-            "board_roll_rad": float(rng.uniform(-0.1, 0.1)),
-            "board_pitch_rad": float(rng.uniform(-0.1, 0.1)),
-            "f_lo_n": float(rng.uniform(1.0, 1.6)),
-            "f_hi_n": float(rng.uniform(7.0, 9.0)),
-        }
+        ranges = {**self.seen, **self.invisible}
+        self.hidden = {key: float(rng.uniform(*ranges[key]))
+                       for key in ("board_height_m", "board_roll_rad", "board_pitch_rad", "f_lo_n", "f_hi_n")}
         self.board_xy = np.array([0.32 + rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02)])
         self.board_yaw = float(rng.uniform(-0.15, 0.15))
         # the stroke: gentle wave across the board, in board coordinates (x, y)
@@ -167,6 +172,14 @@ class Erasing(Task):
         self._z_contact: float | None = None
         self._t_contact: float | None = None
         self._tremor = Tremor(rng, op.tremor_m)
+        # blind: the board's plane as the camera shows it (height and tilt with the
+        # camera's errors), which a press into it by depth d answers with k d per finger
+        v = self.vision_rng
+        h = self.hidden
+        self._plane_point = self.top_centre + [0.0, 0.0, v.normal(0.0, CAMERA_POSITION_ERROR_M)]
+        seen_quat = quat_from_euler(h["board_roll_rad"] + v.normal(0.0, CAMERA_TILT_ERROR_RAD),
+                                    h["board_pitch_rad"] + v.normal(0.0, CAMERA_TILT_ERROR_RAD), self.board_yaw)
+        self._plane_normal = quat_to_matrix(seen_quat)[:, 2]
         self._home = np.r_[seen[0], self._z_guess + 0.06]
         first = self._at(self._home)
         hand.reset(pos=first.wrist_pos, quat=first.wrist_quat, q=q)
@@ -185,7 +198,15 @@ class Erasing(Task):
         R = (np.eye(3) + np.sin(self._roll) * K + (1 - np.cos(self._roll)) * K @ K) @ self._R
         return HandCommand(pads_target - R @ self._mid, matrix_to_quat(R), self._q)
 
+    def predicted_touch(self, hand) -> np.ndarray:
+        out = np.zeros(len(FINGERS))
+        for i, f in enumerate(FINGERS[1:], start=1):
+            depth = float((self._plane_point - hand.pad_frame(f)[0]) @ self._plane_normal)
+            out[i] = FINGER_PRESS_N_M * max(depth, 0.0)
+        return out
+
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
+        touch = self.sense(hand, touch)
         felt = float(touch[1:].sum())
         start = np.r_[self._path[0], self._z_guess]
         if t_s < self._t_reach:

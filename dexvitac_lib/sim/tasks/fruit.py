@@ -17,13 +17,15 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from .base import (TABLE_TOP_Z, GraspModel, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor,
-                   make_compound, min_jerk)
+from ..human_hand import HandParams
+from .base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze,
+                   Task, Tremor, make_compound, min_jerk, pinch_prediction, series)
 
 FRUIT_RADIUS_M = 0.028
 BASKET_HALF_M = 0.07
 BASKET_WALL_M = 0.045
 LIFT_M = 0.02  # higher than this above its resting height = lifted
+STIFFNESS_RANGE_N_M = (1000.0, 4000.0)  # firm (0) ... ripe (1), see Fruit.__init__
 
 
 class Fruit(Task):
@@ -31,6 +33,9 @@ class Fruit(Task):
 
     name = "fruit"
     default_duration_s = 19.8  # paper, Fig. 7
+    scene_attributes = ("fruit_xy", "basket_xy")
+    # look-alike fruits: nothing of this shows; (low, high) over all fruits
+    invisible = {"mass_kg": (0.05, 0.16), "stiffness_n_m": STIFFNESS_RANGE_N_M, "crush_n": (3.5, 9.5)}
 
     def __init__(self, rng: np.random.Generator, *, n_fruits: int = 3, **kw: Any):
         super().__init__(rng, **kw)
@@ -41,8 +46,8 @@ class Fruit(Task):
         self.n = n_fruits
         soft = rng.uniform(0.0, 1.0, n_fruits)  # 0 = firm ... 1 = ripe
         self.hidden = {
-            "mass_kg": [float(m) for m in rng.uniform(0.05, 0.16, n_fruits)],
-            "stiffness_n_m": [float(4000.0 - 3000.0 * s) for s in soft],
+            "mass_kg": [float(m) for m in rng.uniform(*self.invisible["mass_kg"], n_fruits)],
+            "stiffness_n_m": [float(STIFFNESS_RANGE_N_M[1] - np.ptp(STIFFNESS_RANGE_N_M) * s) for s in soft],
             "crush_n": [float(9.0 - 5.0 * s + e) for s, e in zip(soft, rng.uniform(-0.5, 0.5, n_fruits))],
         }
         xs = np.linspace(0.25, 0.25 + 0.085 * (n_fruits - 1), n_fruits)
@@ -56,6 +61,9 @@ class Fruit(Task):
         self.grasps: list[GraspModel] = []
         self.final_in_basket = np.zeros(n_fruits, bool)
         self._filters = [LowPass() for _ in range(n_fruits)]
+
+    def scene_options(self) -> dict[str, Any]:
+        return {"n_fruits": self.n}
 
     def build_scene(self, client: int) -> None:
         a, w, hgt = BASKET_HALF_M, 0.005, BASKET_WALL_M
@@ -155,14 +163,25 @@ class Fruit(Task):
         # close fast enough to be holding it well within the grip phase (0.2 of a fruit's time)
         close = max(0.02 * op.speed, (s_open - 2 * FRUIT_RADIUS_M) / (0.08 * self._per))
         self._squeezes = [Squeeze(s_open, close_speed_m_s=close, gain_m_per_n_s=0.004) for _ in range(self.n)]
+        # blind: the fruit's width as the camera shows it, the flesh at its mean stiffness
+        # in series with the pad (a sphere touches a flat pad at one manifold point)
+        self._widths_seen = 2 * FRUIT_RADIUS_M + self.vision_rng.normal(0.0, CAMERA_SIZE_ERROR_M, self.n)
+        self._k_model = series(0.5 * sum(STIFFNESS_RANGE_N_M), HandParams().pad_stiffness)
         self._home = np.array([0.2, 0.0, 0.2])
         first = self._pose.command(self._home, self._axis, self._forward, s_open)
         hand.reset(pos=first.wrist_pos, quat=first.wrist_quat, q=first.joints)
         # phases within one fruit's time, as fractions: reach, descend, grip, lift, carry, lower, open, rise
         self._phases = np.cumsum([0.0, 0.22, 0.1, 0.2, 0.1, 0.18, 0.06, 0.06, 0.08])
 
+    def _fruit_now(self, t_s: float) -> int:
+        return min(int(t_s // self._per), self.n - 1)
+
+    def predicted_touch(self, hand) -> np.ndarray:
+        return pinch_prediction(hand, self._axis, self._widths_seen[self._i], self._k_model)
+
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
-        i = min(int(t_s // self._per), self.n - 1)
+        i = self._i = self._fruit_now(t_s)
+        touch = self.sense(hand, touch)
         u = (t_s - i * self._per) / self._per
         ph = self._phases
         k = int(np.clip(np.searchsorted(ph, u, side="right") - 1, 0, len(ph) - 2))

@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from .base import (TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box,
-                   make_compound, min_jerk, quat_from_euler, quat_to_matrix)
+from ..human_hand import HandParams
+from .base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task,
+                   Tremor, make_box, make_compound, min_jerk, pinch_prediction, quat_from_euler, quat_to_matrix)
 
 MARKER_RADIUS_M = 0.007
 MARKER_LENGTH_M = 0.11
@@ -39,6 +40,7 @@ class Insertion(Task):
 
     name = "insertion"
     default_duration_s = 11.5  # paper, Fig. 7
+    scene_attributes = ("rack_xy", "holder_xy")
 
     def __init__(self, rng: np.random.Generator, **kw: Any):
         super().__init__(rng, **kw)
@@ -151,6 +153,10 @@ class Insertion(Task):
         # close fast enough to be holding it well within the grip phase (0.14 T)
         close = max(0.02 * op.speed, (s_open - 2 * MARKER_RADIUS_M) / (0.06 * self.duration_s))
         self._squeeze = Squeeze(s_open, close_speed_m_s=close, gain_m_per_n_s=0.004)
+        # blind: the marker's width as the camera shows it; a rigid cylinder on a flat pad
+        # touches along a line (two manifold points of the pad's stiffness)
+        self._width_seen = 2 * MARKER_RADIUS_M + self.vision_rng.normal(0.0, CAMERA_SIZE_ERROR_M)
+        self._k_model = 2 * HandParams().pad_stiffness
         self._tremor = Tremor(rng, op.tremor_m)
         hole = np.r_[self.holder_xy + rng.normal(0.0, op.aim_error_m * 0.7, 2), 0.0]
         self._hole_seen = hole[:2]
@@ -173,7 +179,11 @@ class Insertion(Task):
         K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
         return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
 
+    def predicted_touch(self, hand) -> np.ndarray:
+        return pinch_prediction(hand, self._axis, self._width_seen, self._k_model)
+
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
+        touch = self.sense(hand, touch)
         ph = self._phases
         k = int(np.clip(np.searchsorted(ph, t_s, side="right") - 1, 0, len(ph) - 2))
         a = min_jerk((t_s - ph[k]) / (ph[k + 1] - ph[k]))

@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from .base import (TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box,
-                   min_jerk, quat_from_euler)
+from ..human_hand import HandParams
+from .base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task,
+                   Tremor, make_box, min_jerk, pinch_prediction, quat_from_euler, series)
 
 BULB_WIDTH_M = 0.024       # rest distance between the jaw plates' centres
 JAW_HALF = (0.009, 0.003, 0.011)  # jaw plate half extents (x along, y thickness, z height)
@@ -28,6 +29,10 @@ JAW_TRAVEL_M = 0.009       # full compression per jaw
 STOP_STIFFNESS_N_M = 8000.0
 JAW_DAMPING_N_S_M = 3.0
 BULB_HEIGHT_M = 0.16       # bulb centre above the table
+STIFFNESS_RANGE_N_M = (450.0, 1400.0)
+PAD_PRESS_STIFFNESS_N_M = 4 * HandParams().pad_stiffness
+"""A fingertip pad pressed flat on a jaw plate: four manifold points of the pad's contact
+stiffness each (N/m)."""
 
 
 class Pipetting(Task):
@@ -35,19 +40,21 @@ class Pipetting(Task):
 
     name = "pipetting"
     default_duration_s = 12.5  # paper, Fig. 7
+    scene_attributes = ("bulb_pos", "bulb_quat")
+    # hidden, (low, high) of a uniform draw; none of it shows: rubber looks alike, the
+    # window and the hold are the liquid's
+    invisible = {
+        "stiffness_n_m": STIFFNESS_RANGE_N_M,
+        "f_lo_n": (1.6, 2.2),
+        "f_hi_n": (4.0, 4.8),
+        "hold_s": (0.6, 0.9),
+    }
 
     def __init__(self, rng: np.random.Generator, **kw: Any):
         super().__init__(rng, **kw)
         # Bulb stiffness per jaw: 2-4.5 N over 1.5-9 mm, a soft pipette bulb.
-        k = float(rng.uniform(450.0, 1400.0))
-        f_lo = float(rng.uniform(1.6, 2.2))
-        f_hi = float(rng.uniform(4.0, 4.8))
-        self.hidden = {
-            "stiffness_n_m": k,
-            "f_lo_n": f_lo,
-            "f_hi_n": f_hi,
-            "hold_s": float(rng.uniform(0.6, 0.9)),
-        }
+        self.hidden = {key: float(rng.uniform(*self.invisible[key]))
+                       for key in ("stiffness_n_m", "f_lo_n", "f_hi_n", "hold_s")}
         yaw = float(rng.uniform(-0.25, 0.25))
         self.bulb_pos = np.array([0.30 + rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02),
                                   TABLE_TOP_Z + BULB_HEIGHT_M])
@@ -171,10 +178,17 @@ class Pipetting(Task):
         self._t_reach = 0.22 * T
         self._t_release: float | None = None
         self._tremor = Tremor(rng, op.tremor_m)
+        # blind: the bulb's width as the camera shows it, and the rubber at its mean stiffness
+        self._width_seen = outer + self.vision_rng.normal(0.0, CAMERA_SIZE_ERROR_M)
+        self._k_model = series(0.5 * sum(STIFFNESS_RANGE_N_M), PAD_PRESS_STIFFNESS_N_M)
         self._init_cmd = self._pose.command(self._start, self._axis, self._forward, s_open)
         hand.reset(pos=self._init_cmd.wrist_pos, quat=self._init_cmd.wrist_quat, q=self._init_cmd.joints)
 
+    def predicted_touch(self, hand) -> np.ndarray:
+        return pinch_prediction(hand, self._axis, self._width_seen, self._k_model)
+
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
+        touch = self.sense(hand, touch)
         sq, T = self._squeeze, self.duration_s
         target_n = 0.0
         if t_s < self._t_reach:  # over the bulb, then straight down beside its jaws

@@ -1,0 +1,174 @@
+"""Does a task need touch? The same scripted demonstrator with and without it, and how
+much of the pre-contact camera view the hidden quantities change.
+
+* :func:`demo_episode` plays one task's demonstrator on one seed - the same scene, hand
+  and operator as :func:`dexvitac_lib.sim.rig.run_episode` draws for that seed, felt
+  forces as the rig computes them (k x penetration per pad), no sensor models - either
+  with touch or blind (``Task(blind=True)``: touch replaced by the forces the
+  demonstrator's model predicts from what the camera shows, with the camera's errors,
+  and the prior means of what it cannot show).
+* :func:`pixel_change` renders the first fisheye frame (the hand at its start pose, before
+  any contact) with a task's invisible quantities at the low and at the high ends of
+  their ranges, and counts the pixels that differ.
+* :func:`touch_necessity` runs both over seeds, one row per task.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pybullet as p
+
+from ...errors import ConfigError
+
+PIXEL_TOLERANCE = 8
+"""A pixel counts as changed when a channel differs by more than this (0-255): above the
+renderer's anti-aliasing and shading jitter of an unchanged scene."""
+
+
+@dataclass
+class DemoResult:
+    """One demonstrator episode: success, reason, simulated and wall seconds."""
+
+    task: str
+    seed: int
+    blind: bool
+    success: bool
+    reason: str
+    sim_s: float
+    wall_s: float
+
+
+def _task(name: str, seed: int, *, blind: bool, operator: str | None = None):
+    from ..rig import _rng, operator_style
+    from . import TASKS
+
+    if name not in TASKS:
+        raise ConfigError(f"unknown task {name!r}; known: {sorted(TASKS)}")
+    return TASKS[name](_rng(seed, "task"), operator=None if operator is None else operator_style(operator),
+                       blind=blind)
+
+
+def demo_episode(name: str, seed: int, *, blind: bool = False, operator: str | None = None) -> DemoResult:
+    """Play task ``name``'s demonstrator for ``seed`` to its end (see the module doc)."""
+    from .. import world
+    from ..human_hand import HandParams, HumanHand
+    from ..tactile import hand_touch
+
+    wall0 = time.perf_counter()
+    task = _task(name, seed, blind=blind, operator=operator)
+    client = world.connect()
+    try:
+        hand = HumanHand(client, HandParams())
+        task.build(client, hand)
+        dt = world.timestep(client)
+        n_max = int(np.ceil(task.duration_s * 1.5 / dt))
+        touch = np.zeros(5)
+        t = 0.0
+        for k in range(1, n_max + 1):
+            cmd = task.command((k - 1) * dt, hand, touch)
+            hand.set_wrist_pose(cmd.wrist_pos, cmd.wrist_quat)
+            hand.set_joint_targets(cmd.joints)
+            p.stepSimulation(physicsClientId=client)
+            t = k * dt
+            task.on_step(client, t)
+            touch = hand_touch(client, hand)
+            if task.done(t):
+                break
+        ok, why = task.outcome()
+    finally:
+        world.disconnect(client)
+    return DemoResult(name, int(seed), bool(blind), bool(ok), str(why), t, time.perf_counter() - wall0)
+
+
+def _first_frame(name: str, seed: int, hidden: dict, size: int) -> np.ndarray:
+    from ...streams import FisheyeIntrinsics
+    from .. import world
+    from ..fisheye import FisheyeCamera
+    from ..human_hand import HandParams, HumanHand
+
+    task = _task(name, seed, blind=False)
+    task.hidden.update(hidden)
+    client = world.connect()
+    try:
+        hand = HumanHand(client, HandParams())
+        task.build(client, hand)
+        cam = FisheyeCamera(FisheyeIntrinsics.equidistant(size, size))
+        return cam.render(client, *hand.camera_mount_pose())
+    finally:
+        world.disconnect(client)
+
+
+def _extreme(value, end: float):
+    return [end] * len(value) if isinstance(value, list) else end
+
+
+def pixel_change(name: str, seed: int, *, which: str = "invisible", size: int = 224) -> tuple[int, int]:
+    """(changed, total) pixels of the pre-contact fisheye frame between the task's
+    ``which`` ("invisible" or "seen") hidden quantities all at their low and all at their
+    high ends; (0, total) when the task has none."""
+    from . import TASKS
+
+    ranges = getattr(TASKS[name], which)
+    base = _task(name, seed, blind=False).hidden
+    lo = {k: _extreme(base[k], r[0]) for k, r in ranges.items()}
+    hi = {k: _extreme(base[k], r[1]) for k, r in ranges.items()}
+    if not ranges:
+        return 0, size * size
+    a, b = _first_frame(name, seed, lo, size), _first_frame(name, seed, hi, size)
+    diff = np.abs(a.astype(int) - b.astype(int)).max(axis=2) > PIXEL_TOLERANCE
+    return int(diff.sum()), size * size
+
+
+@dataclass
+class NecessityRow:
+    """Per task: demonstrator successes with touch and blind over ``seeds``, and the
+    pixel change of the pre-contact view (invisible quantities; seen ones for reference)."""
+
+    task: str
+    seeds: list[int]
+    touch: list[DemoResult]
+    blind: list[DemoResult]
+    pixels_invisible: tuple[int, int]
+    pixels_seen: tuple[int, int]
+
+    @property
+    def touch_rate(self) -> float:
+        return float(np.mean([r.success for r in self.touch]))
+
+    @property
+    def blind_rate(self) -> float:
+        return float(np.mean([r.success for r in self.blind]))
+
+
+def touch_necessity(tasks: Sequence[str], seeds: Sequence[int], *, pixel_size: int = 224,
+                    progress: bool = True) -> list[NecessityRow]:
+    """Run every task's demonstrator with touch and blind on ``seeds``, and measure the
+    pixel change (on the first seed)."""
+    from tqdm import tqdm
+
+    rows = []
+    for name in tasks:
+        touch, blind = [], []
+        for s in tqdm(list(seeds), desc=name, unit="seed", disable=not progress):
+            touch.append(demo_episode(name, s))
+            blind.append(demo_episode(name, s, blind=True))
+        rows.append(NecessityRow(name, [int(s) for s in seeds], touch, blind,
+                                 pixel_change(name, seeds[0], size=pixel_size),
+                                 pixel_change(name, seeds[0], which="seen", size=pixel_size)))
+    return rows
+
+
+def format_table(rows: Sequence[NecessityRow]) -> str:
+    """The rows as a markdown table."""
+    out = ["| task | touch | blind | pixels changed (invisible) | pixels changed (seen) | seeds |",
+           "|---|---|---|---|---|---|"]
+    for r in rows:
+        n = len(r.seeds)
+        pi, ps = r.pixels_invisible, r.pixels_seen
+        out.append(f"| {r.task} | {sum(x.success for x in r.touch)}/{n} | {sum(x.success for x in r.blind)}/{n} | "
+                   f"{pi[0]} of {pi[1]} ({pi[0] / pi[1]:.3%}) | {ps[0]} of {ps[1]} ({ps[0] / ps[1]:.2%}) | "
+                   f"{r.seeds[0]}..{r.seeds[-1]} |")
+    return "\n".join(out)

@@ -1,0 +1,126 @@
+"""Where an episode's wall time goes: physics steps, the demonstrator, the tactile model
+(contact query + ray casts, the board's 1 kHz samples), the cube-map render, JPEG
+encoding - and the simulated seconds per wall second, with and without the camera.
+
+Run ``python -m pytest tests/benchmarks/test_bench_sim_speed.py -m benchmarks -s``
+(``DEXVITAC_SPEED_TASK``, ``DEXVITAC_SPEED_SIZES=96,224``, ``DEXVITAC_SPEED_SECONDS``
+choose the episode). To compare with another commit, run the same file there
+(``git worktree add /tmp/before <commit>``; ``PYTHONPATH=/tmp/before python
+tests/benchmarks/test_bench_sim_speed.py``) and set the two JSON outputs side by side
+with ``--compare before.json after.json``. The machine is shared: compare ratios.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pybullet as p
+import pytest
+
+PARTS = ("physics step", "demonstrator", "task check", "tactile contacts", "tactile rays", "tactile board",
+         "camera render", "jpeg", "recording + models")
+
+
+def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: float) -> dict:
+    """Run one rig episode of ``seconds`` simulated seconds and time its parts (s)."""
+    from dexvitac_lib.sim import fisheye, rig, tactile, world
+    from dexvitac_lib.sim.tasks import TASKS
+
+    acc: dict[str, float] = defaultdict(float)
+    saved = []
+
+    def wrap(owner, name, part):
+        fn = getattr(owner, name)
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[part] += time.perf_counter() - t0
+        saved.append((owner, name, fn))
+        setattr(owner, name, timed)
+
+    wrap(p, "stepSimulation", "physics step")
+    wrap(p, "rayTestBatch", "tactile rays")
+    wrap(p, "getCameraImage", "camera render")
+    wrap(rig, "_jpeg", "jpeg")
+    wrap(rig.TactileSensorModel, "sample", "tactile board")
+    if hasattr(rig, "hand_pressure"):
+        wrap(rig, "hand_pressure", "tactile contacts")
+    wrap(tactile.HandPads, "pressure", "tactile contacts")
+    wrap(fisheye.FisheyeCamera, "render", "camera all")
+    cls = TASKS[task]
+    wrap(cls, "command", "demonstrator")
+    wrap(cls, "on_step", "task check")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            r = rig.run_episode(task, seed, Path(tmp) / "ep", camera=camera, camera_size=(size, size),
+                                duration_s=seconds)
+            wall = time.perf_counter() - t0
+    finally:
+        for owner, name, fn in reversed(saved):
+            setattr(owner, name, fn)
+    acc["tactile contacts"] -= acc["tactile rays"]
+    acc["camera render"] = acc.get("camera render", 0.0)
+    acc["camera remap"] = max(acc.pop("camera all", 0.0) - acc["camera render"], 0.0)
+    acc["recording + models"] = wall - sum(acc.values())
+    client_iters = world.SOLVER_ITERATIONS
+    return {"task": task, "camera": camera, "size": size if camera else None, "sim_s": r.duration_s,
+            "wall_s": wall, "sim_s_per_wall_s": r.duration_s / wall, "solver_iterations": client_iters,
+            "parts_s": dict(acc)}
+
+
+def run_all(task: str, seconds: float, sizes: list[int]) -> list[dict]:
+    rows = [episode_breakdown(task, 3, False, 0, seconds)]
+    rows += [episode_breakdown(task, 3, True, s, seconds) for s in sizes]
+    return rows
+
+
+def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
+    out = []
+    for i, r in enumerate(rows):
+        b = before[i] if before else None
+        head = f"{r['task']} camera={'off' if not r['camera'] else r['size']} ({r['sim_s']:.1f} sim s)"
+        out.append(head)
+        out.append(f"  {'part':<20}" + (f"{'before s':>10}" if b else "") + f"{'s':>10}" + ("  ratio" if b else ""))
+        for part in list(PARTS[:7]) + ["camera remap"] + list(PARTS[7:]):
+            now = r["parts_s"].get(part, 0.0)
+            line = f"  {part:<20}"
+            if b:
+                was = b["parts_s"].get(part, 0.0)
+                line += f"{was:>10.2f}{now:>10.2f}  " + (f"{was / now:5.1f}x" if now > 1e-3 else "   -")
+            else:
+                line += f"{now:>10.2f}"
+            out.append(line)
+        tail = f"  total wall {r['wall_s']:.1f} s = {r['sim_s_per_wall_s']:.2f} sim s per wall s"
+        if b:
+            tail = (f"  total wall {b['wall_s']:.1f} -> {r['wall_s']:.1f} s; sim s per wall s "
+                    f"{b['sim_s_per_wall_s']:.2f} -> {r['sim_s_per_wall_s']:.2f} "
+                    f"({r['sim_s_per_wall_s'] / b['sim_s_per_wall_s']:.1f}x); solver iterations "
+                    f"{b['solver_iterations']} -> {r['solver_iterations']}")
+        out.append(tail)
+    return "\n".join(out)
+
+
+@pytest.mark.benchmarks
+def test_episode_speed_breakdown():
+    task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
+    sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "96,224").split(",") if s]
+    rows = run_all(task, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes)
+    print("\n" + format_rows(rows))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 4 and sys.argv[1] == "--compare":
+        print(format_rows(json.loads(Path(sys.argv[3]).read_text()), json.loads(Path(sys.argv[2]).read_text())))
+    else:
+        task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
+        sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "96,224").split(",") if s]
+        print(json.dumps(run_all(task, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes)))
