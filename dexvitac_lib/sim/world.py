@@ -10,7 +10,7 @@ import pybullet as p
 from ..errors import ConfigError
 
 GRAVITY_M_S2 = 9.81
-SOLVER_ITERATIONS = 50
+SOLVER_ITERATIONS = 30
 
 
 def connect(timestep_s: float = 1e-3, solver_iterations: int = SOLVER_ITERATIONS) -> int:

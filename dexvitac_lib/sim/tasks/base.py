@@ -622,18 +622,28 @@ def true_touch(client: int, hand) -> np.ndarray:
     return out
 
 
+def pad_corners(hand, finger: str) -> np.ndarray:
+    """(4, 3) world positions of a pad face's corners (m)."""
+    from ..human_hand import PAD_SIZE_M
+
+    pos, quat = hand.pad_frame(finger)
+    R = quat_to_matrix(quat)
+    half = np.array([[sx * PAD_SIZE_M[0] / 2, sy * PAD_SIZE_M[1] / 2, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+    return pos + half @ R.T
+
+
 def pinch_prediction(hand, axis: np.ndarray, width_m: float, stiffness_n_m: float,
                      fingers: tuple[str, ...] = ("index",)) -> np.ndarray:
     """(5,) N: the squeeze a blind person expects in a two-sided pinch of an object of
     (seen) width ``width_m`` along ``axis`` (thumb -> fingers, unit): each side presses
-    with ``stiffness_n_m`` times half the overlap of the pads' separation (their actual
-    pose: proprioception, not touch) with the width."""
+    with ``stiffness_n_m`` times half the overlap of the pads' separation with the width.
+    The separation is the pads' actual pose (proprioception, not touch): between the
+    innermost corners of the (tilted) pad faces along ``axis``."""
     from ...streams import FINGERS
 
-    thumb = hand.pad_frame("thumb")[0]
-    others = np.mean([hand.pad_frame(f)[0] for f in fingers], axis=0)
-    sep = float((others - thumb) @ axis)
-    f = stiffness_n_m * max(0.0, 0.5 * (width_m - sep))
+    thumb = float((pad_corners(hand, "thumb") @ axis).max())
+    others = float(np.mean([(pad_corners(hand, f) @ axis).min() for f in fingers]))
+    f = stiffness_n_m * max(0.0, 0.5 * (width_m - (others - thumb)))
     out = np.zeros(len(FINGERS))
     out[0] = f
     for name in fingers:

@@ -20,8 +20,9 @@ import numpy as np
 import pybullet as p
 
 from ...streams import FINGERS
+from ..human_hand import HandParams
 from .base import (CAMERA_POSITION_ERROR_M, CAMERA_TILT_ERROR_RAD, TABLE_TOP_Z, ForceRegulator, HandCommand, LowPass,
-                   Task, Tremor, make_box, matrix_to_quat, min_jerk, quat_from_euler, quat_to_matrix)
+                   Task, Tremor, make_box, matrix_to_quat, min_jerk, pad_corners, quat_from_euler, quat_to_matrix)
 
 BOARD_HALF = (0.16, 0.11, 0.01)  # m
 N_INK = 24
@@ -30,10 +31,11 @@ ERASE_RADIUS_M = 0.012
 COVERAGE_REQUIRED = 0.9
 OVERPRESS_S = 0.2
 _WOBBLE_IN_CONTACT = 0.15  # fraction of the wrist wobble along the vertical left while pressing
-FINGER_PRESS_N_M = 500.0
-"""Force per metre one nearly straight finger's pad gives when pressed into the board
-(N/m): the four fingers together measured ~2 kN/m in this hand (pad contact in series
-with the finger joints' servo), the blind demonstrator's model of a press."""
+FINGER_PRESS_N_M = HandParams().pad_stiffness
+"""Force per metre a finger's pad gives when pressed into the board at its lowest corner
+(N/m): the tipped pad touches at one edge, one manifold point of the pad's contact
+stiffness (a touch episode measured a median force / depth of 5.9 kN/m); the blind
+demonstrator's model of a press."""
 _PAD_CORNERS = [np.array([sx * 0.0083, sy * 0.0042, 0.0]) for sx in (-1, 1) for sy in (-1, 1)]
 
 
@@ -201,7 +203,7 @@ class Erasing(Task):
     def predicted_touch(self, hand) -> np.ndarray:
         out = np.zeros(len(FINGERS))
         for i, f in enumerate(FINGERS[1:], start=1):
-            depth = float((self._plane_point - hand.pad_frame(f)[0]) @ self._plane_normal)
+            depth = float(((self._plane_point - pad_corners(hand, f)) @ self._plane_normal).max())
             out[i] = FINGER_PRESS_N_M * max(depth, 0.0)
         return out
 

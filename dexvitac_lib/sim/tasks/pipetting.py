@@ -30,6 +30,7 @@ STOP_STIFFNESS_N_M = 8000.0
 JAW_DAMPING_N_S_M = 3.0
 BULB_HEIGHT_M = 0.16       # bulb centre above the table
 STIFFNESS_RANGE_N_M = (450.0, 1400.0)
+"""Per-jaw stiffness range, N/m (uniform): 2-4.5 N over 1.5-9 mm, a soft pipette bulb."""
 PAD_PRESS_STIFFNESS_N_M = 4 * HandParams().pad_stiffness
 """A fingertip pad pressed flat on a jaw plate: four manifold points of the pad's contact
 stiffness each (N/m)."""
