@@ -351,7 +351,7 @@ def _simulate(client: int, task, hand: HumanHand, board: TactileSensorModel, cam
         task.on_step(client, t_s)
 
         force = pads.pressure()
-        touch = force.sum(axis=(1, 2))  # what the person feels: the true normal force
+        touch = pads.totals  # what the person feels: the true normal force (tactile.hand_touch)
         board.sample(force, t_ns)
         acc_force += force
         acc_n += 1

@@ -290,11 +290,14 @@ class HandPads:
             raise ConfigError(f"HandPads.refresh_every must be >= 1, got {refresh_every}")
         self.client, self.hand, self.geometry, self.refresh_every = client, hand, geometry, refresh_every
         self._shapes: dict[int, tuple[int, dict[int, np.ndarray]]] = {}  # pad -> (age, shapes)
+        self.totals = np.zeros(len(FINGERS))
+        """(5,) N per pad of the last :meth:`pressure`, summed as :func:`hand_touch` sums them."""
 
     def pressure(self) -> np.ndarray:
         """(5, rows, cols) true force per taxel, N, for the current physics state."""
         g = self.geometry
         out = np.zeros((len(FINGERS), g.rows, g.cols))
+        self.totals = np.zeros(len(FINGERS))
         by_link = _contacts_by_link(self.client, self.hand.body)
         stiffness: dict = {}  # per call: body ids may be reused after removeBody
         for i, f in enumerate(FINGERS):
@@ -311,6 +314,7 @@ class HandPads:
             if age >= self.refresh_every or shapes.keys() != per_body.keys():
                 age, shapes = 0, _pad_shapes(self.client, pos, rot, per_body, g)
             self._shapes[i] = (age + 1, shapes)
+            self.totals[i] = sum(v[0] for v in per_body.values())
             for b, w in shapes.items():
                 out[i] += per_body[b][0] * w
         return out

@@ -11,6 +11,11 @@ from ..errors import ConfigError
 
 GRAVITY_M_S2 = 9.81
 SOLVER_ITERATIONS = 30
+"""Constraint-solver iterations of the human-hand scenes: the hand has no gear couplings
+(its joints are independent servos), and 30 iterations keep the press location and force
+within the tactile tests' tolerances (20 do not: a fingertip press lands 2.7 mm off);
+the former 50 cost 1.5x the physics time. Robot scenes with coupled joints need
+``retarget.handmodel.MIN_SOLVER_ITERATIONS``."""
 
 
 def connect(timestep_s: float = 1e-3, solver_iterations: int = SOLVER_ITERATIONS) -> int:

@@ -3,7 +3,7 @@
 encoding - and the simulated seconds per wall second, with and without the camera.
 
 Run ``python -m pytest tests/benchmarks/test_bench_sim_speed.py -m benchmarks -s``
-(``DEXVITAC_SPEED_TASK``, ``DEXVITAC_SPEED_SIZES=96,224``, ``DEXVITAC_SPEED_SECONDS``
+(``DEXVITAC_SPEED_TASK``, ``DEXVITAC_SPEED_SIZES=0,96,224`` (0: camera off), ``DEXVITAC_SPEED_SECONDS``
 choose the episode). To compare with another commit, run the same file there
 (``git worktree add /tmp/before <commit>``; ``PYTHONPATH=/tmp/before python
 tests/benchmarks/test_bench_sim_speed.py``) and set the two JSON outputs side by side
@@ -78,9 +78,8 @@ def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: fl
 
 
 def run_all(task: str, seconds: float, sizes: list[int]) -> list[dict]:
-    rows = [episode_breakdown(task, 3, False, 0, seconds)]
-    rows += [episode_breakdown(task, 3, True, s, seconds) for s in sizes]
-    return rows
+    """One episode per camera size (0: camera off)."""
+    return [episode_breakdown(task, 3, s > 0, s, seconds) for s in sizes]
 
 
 def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
@@ -112,15 +111,18 @@ def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
 @pytest.mark.benchmarks
 def test_episode_speed_breakdown():
     task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
-    sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "96,224").split(",") if s]
+    sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "0,96,224").split(",") if s]
     rows = run_all(task, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes)
     print("\n" + format_rows(rows))
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 4 and sys.argv[1] == "--compare":
-        print(format_rows(json.loads(Path(sys.argv[3]).read_text()), json.loads(Path(sys.argv[2]).read_text())))
+    if len(sys.argv) == 4 and sys.argv[1] == "--compare":  # JSON files, or folders of them (matched by name)
+        a, b = Path(sys.argv[2]), Path(sys.argv[3])
+        pairs = [(a / f.name, f) for f in sorted(b.glob("*.json"))] if b.is_dir() else [(a, b)]
+        for pa, pb in pairs:
+            print(format_rows(json.loads(pb.read_text()), json.loads(pa.read_text())))
     else:
         task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
-        sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "96,224").split(",") if s]
+        sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "0,96,224").split(",") if s]
         print(json.dumps(run_all(task, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes)))

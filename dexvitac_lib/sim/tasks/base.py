@@ -8,6 +8,16 @@ PyBullet client, plays a scripted human demonstrator (``.command``) that may rea
 touch, accumulates its success statistics every physics step (``.on_step``) and finally
 judges the episode from physical state only (``.outcome``).
 
+Blind demonstrators (``Task(rng, blind=True)``): the same script, but what it feels is
+replaced by what its model of the scene predicts (:meth:`Task.predicted_touch`): the
+quantities the camera shows, with the error of a camera estimate at the policy
+resolution (``CAMERA_*_ERROR``), and the prior means of those it cannot show
+(``Task.invisible``). See :mod:`.necessity`.
+
+Scenes as data: :meth:`Task.scene` / :meth:`Task.from_scene` carry an episode's scene
+(placements, hidden parameters, operator, the demonstrator's generators) without seeds;
+the rig writes it into ``sim_episode.json`` (``rig.rebuild_scene``).
+
 Units: metres, seconds, newtons, radians; quaternions xyzw; world z up, table top at z=0.
 """
 from __future__ import annotations
@@ -150,6 +160,7 @@ class Task(ABC):
         # demonstrator draws as the touch one
         seq = getattr(rng.bit_generator, "seed_seq", None)
         self.vision_rng = np.random.default_rng(seq.spawn(1)[0] if seq is not None else 0)
+        self._vision_rng_state = self.vision_rng.bit_generator.state
         self.operator = resolve_operator(operator, rng)
         self.nominal_duration_s = float(nominal_duration_s or self.default_duration_s)
         if not 1.0 <= self.nominal_duration_s <= 120.0:
@@ -180,7 +191,11 @@ class Task(ABC):
         return {"task": self.name, "operator_style": asdict(self.operator),
                 "nominal_duration_s": self.nominal_duration_s, "options": self.scene_options(),
                 "hidden": {k: plain(v) for k, v in self.hidden.items()},
-                "objects": {k: plain(getattr(self, k)) for k in self.scene_attributes}}
+                "objects": {k: plain(getattr(self, k)) for k in self.scene_attributes},
+                # the demonstrator's generators as they stood before it planned: the same
+                # person's same motions (with the same physics) in a rebuilt scene
+                "demonstrator_rng": getattr(self, "_plan_rng_state", self.rng.bit_generator.state),
+                "vision_rng": self._vision_rng_state}
 
     @staticmethod
     def from_scene(scene: dict[str, Any], *, blind: bool = False) -> "Task":
@@ -209,6 +224,12 @@ class Task(ABC):
         for k in cls.scene_attributes:
             v = scene["objects"][k]
             setattr(task, k, np.asarray(v, float) if isinstance(v, list) else v)
+        for attr, key in (("rng", "demonstrator_rng"), ("vision_rng", "vision_rng")):
+            if scene.get(key):
+                g = np.random.default_rng(0)
+                g.bit_generator.state = scene[key]
+                setattr(task, attr, g)
+        task._vision_rng_state = task.vision_rng.bit_generator.state
         return task
 
     # -- scene
@@ -219,6 +240,7 @@ class Task(ABC):
         self.build_scene(client)
         self.hand = hand
         if hand is not None:
+            self._plan_rng_state = self.rng.bit_generator.state
             self.plan(hand)
 
     @abstractmethod

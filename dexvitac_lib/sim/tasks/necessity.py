@@ -30,7 +30,8 @@ renderer's anti-aliasing and shading jitter of an unchanged scene."""
 
 @dataclass
 class DemoResult:
-    """One demonstrator episode: success, reason, simulated and wall seconds."""
+    """One demonstrator episode: success, reason, simulated and wall seconds, and when
+    each finger's pad first touched anything ((5,) s, NaN: never)."""
 
     task: str
     seed: int
@@ -39,6 +40,7 @@ class DemoResult:
     reason: str
     sim_s: float
     wall_s: float
+    first_contact_s: np.ndarray
 
 
 def _task(name: str, seed: int, *, blind: bool, operator: str | None = None):
@@ -53,34 +55,54 @@ def _task(name: str, seed: int, *, blind: bool, operator: str | None = None):
 
 def demo_episode(name: str, seed: int, *, blind: bool = False, operator: str | None = None) -> DemoResult:
     """Play task ``name``'s demonstrator for ``seed`` to its end (see the module doc)."""
+    return _play(_task(name, seed, blind=blind, operator=operator), seed)
+
+
+def replay_demonstration(sim_episode, *, blind: bool = False) -> DemoResult:
+    """Play a recorded episode's demonstrator again in its scene rebuilt from the sidecar
+    alone (``rig.rebuild_scene``: recorded placements, hidden parameters and the
+    demonstrator's generators, no seed), without sensor models. With the same physics
+    this is the same person's same motions: the outcome and the contacts should repeat.
+    ``DemoResult.first_contact_s`` gives, per finger, when its pad first touched."""
+    from ..rig import scene_from_episode
+    from .base import Task
+
+    scene = sim_episode if isinstance(sim_episode, dict) and "objects" in sim_episode \
+        else scene_from_episode(sim_episode)
+    return _play(Task.from_scene(scene, blind=blind), -1)
+
+
+def _play(task, seed: int) -> DemoResult:
     from .. import world
     from ..human_hand import HandParams, HumanHand
     from ..tactile import hand_touch
 
     wall0 = time.perf_counter()
-    task = _task(name, seed, blind=blind, operator=operator)
+    name, blind = task.name, task.blind
+    first = np.full(5, np.nan)
     client = world.connect()
     try:
         hand = HumanHand(client, HandParams())
         task.build(client, hand)
-        dt = world.timestep(client)
-        n_max = int(np.ceil(task.duration_s * 1.5 / dt))
+        dt_ns = int(round(world.timestep(client) * 1e9))
+        n_max = int(np.ceil(task.duration_s * 1.5 * 1e9 / dt_ns))  # as the rig: RigConfig.max_duration_factor
         touch = np.zeros(5)
         t = 0.0
         for k in range(1, n_max + 1):
-            cmd = task.command((k - 1) * dt, hand, touch)
+            cmd = task.command((k - 1) * dt_ns / 1e9, hand, touch)  # times computed as the rig does
             hand.set_wrist_pose(cmd.wrist_pos, cmd.wrist_quat)
             hand.set_joint_targets(cmd.joints)
             p.stepSimulation(physicsClientId=client)
-            t = k * dt
+            t = k * dt_ns / 1e9
             task.on_step(client, t)
             touch = hand_touch(client, hand)
+            first[np.isnan(first) & (touch > 0)] = t
             if task.done(t):
                 break
         ok, why = task.outcome()
     finally:
         world.disconnect(client)
-    return DemoResult(name, int(seed), bool(blind), bool(ok), str(why), t, time.perf_counter() - wall0)
+    return DemoResult(name, int(seed), bool(blind), bool(ok), str(why), t, time.perf_counter() - wall0, first)
 
 
 def _first_frame(name: str, seed: int, hidden: dict, size: int) -> np.ndarray:
