@@ -217,3 +217,18 @@ def test_sidecar_scene_rebuilds_the_episode_without_redrawing(episodes):
         world.disconnect(c)
     with pytest.raises(RecordingError, match="scene"):
         scene_from_episode({"task": TASK})
+
+
+def test_rebuilt_scene_replays_the_recorded_demonstration(tmp_path):
+    """The sidecar's scene alone replays the same demonstration: same contacts, to the
+    tactile frame that flagged them."""
+    from dexvitac_lib.sim.tasks.necessity import CONTACT_TOLERANCE_S, recorded_first_contact, replay_demonstration
+
+    r = run_episode("fruit", 2, tmp_path / "ep", camera=False, duration_s=4.0, operator="average")
+    replay = replay_demonstration(r.bag_dir, duration_s=4.0)
+    rec = recorded_first_contact(r.bag_dir)
+    assert (~np.isnan(rec)).sum() >= 2, "thumb and index should have touched the fruit"
+    np.testing.assert_array_equal(np.isnan(replay.first_contact_s), np.isnan(rec))
+    lag = (rec - replay.first_contact_s)[~np.isnan(rec)]
+    assert np.all(lag >= -1e-3) and np.all(lag <= CONTACT_TOLERANCE_S), lag
+    assert replay.success == r.success

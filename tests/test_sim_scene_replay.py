@@ -3,21 +3,15 @@
 the demonstrator's generators - no seed, no re-drawing), replays the human's demonstration
 and reproduces the recorded outcome and contact events.
 
-Tolerance of the contact events: the recorded contact flags are per 60 Hz tactile frame
-(a frame is flagged when any 1 kHz sample in it touched), so the first contact is known
-to one frame (16.7 ms); dropped frames can hide one more. 40 ms covers two frames plus a
-step. Slow (one demonstration per episode, ~15-30 s each)."""
+Contact events within ``necessity.CONTACT_TOLERANCE_S``. Slow (one demonstration per
+episode, ~15-30 s each)."""
 import numpy as np
 import pytest
 
-from dexvitac_lib import truth
 from dexvitac_lib.paths import sample_session
 from dexvitac_lib.session import load_session
 from dexvitac_lib.sim.rig import scene_from_episode
-from dexvitac_lib.sim.tasks.necessity import replay_demonstration
-from dexvitac_lib.streams import FINGERS
-
-CONTACT_TOLERANCE_S = 0.04
+from dexvitac_lib.sim.tasks.necessity import CONTACT_TOLERANCE_S, recorded_first_contact, replay_demonstration
 
 
 def _episodes():
@@ -26,20 +20,6 @@ def _episodes():
         return []
     s = load_session(root)
     return [(e.episode_id, s.episode_dir(e)) for e in s.episodes]
-
-
-def recorded_first_contact(bag_dir) -> np.ndarray:
-    """(5,) s: the true time of the first recorded tactile frame flagged in contact, per
-    finger (NaN: never)."""
-    tt = truth.read_tactile_truth(bag_dir)
-    rows = truth.read_truth(bag_dir)
-    t = rows[rows["stream"] == "tactile"].sort_values("index")["t_true_ns"].to_numpy() / 1e9
-    out = np.full(len(FINGERS), np.nan)
-    for i in range(len(FINGERS)):
-        hit = np.nonzero(tt["contact"][:, i])[0]
-        if hit.size:
-            out[i] = t[hit[0]]
-    return out
 
 
 @pytest.mark.slow

@@ -7,7 +7,11 @@ Run ``python -m pytest tests/benchmarks/test_bench_sim_speed.py -m benchmarks -s
 choose the episode). To compare with another commit, run the same file there
 (``git worktree add /tmp/before <commit>``; ``PYTHONPATH=/tmp/before python
 tests/benchmarks/test_bench_sim_speed.py``) and set the two JSON outputs side by side
-with ``--compare before.json after.json``. The machine is shared: compare ratios.
+with ``--compare before.json after.json``.
+
+Times are this process's CPU seconds (``time.process_time``), not wall seconds: on a
+shared machine the wall clock mostly measures the other users, while CPU time is what one
+episode costs an idle core ("sim s per CPU s" = sim s per wall s on a core of its own).
 """
 from __future__ import annotations
 
@@ -38,11 +42,11 @@ def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: fl
         fn = getattr(owner, name)
 
         def timed(*a, **k):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             try:
                 return fn(*a, **k)
             finally:
-                acc[part] += time.perf_counter() - t0
+                acc[part] += time.process_time() - t0
         saved.append((owner, name, fn))
         setattr(owner, name, timed)
 
@@ -60,10 +64,10 @@ def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: fl
     wrap(cls, "on_step", "task check")
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             r = rig.run_episode(task, seed, Path(tmp) / "ep", camera=camera, camera_size=(size, size),
                                 duration_s=seconds)
-            wall = time.perf_counter() - t0
+            wall = time.process_time() - t0
     finally:
         for owner, name, fn in reversed(saved):
             setattr(owner, name, fn)
@@ -88,7 +92,8 @@ def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
         b = before[i] if before else None
         head = f"{r['task']} camera={'off' if not r['camera'] else r['size']} ({r['sim_s']:.1f} sim s)"
         out.append(head)
-        out.append(f"  {'part':<20}" + (f"{'before s':>10}" if b else "") + f"{'s':>10}" + ("  ratio" if b else ""))
+        out.append(f"  {'part (CPU s)':<20}" + (f"{'before':>10}" if b else "") + f"{'after' if b else 's':>10}"
+                   + ("  speed-up" if b else ""))
         for part in list(PARTS[:7]) + ["camera remap"] + list(PARTS[7:]):
             now = r["parts_s"].get(part, 0.0)
             line = f"  {part:<20}"
@@ -98,9 +103,9 @@ def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
             else:
                 line += f"{now:>10.2f}"
             out.append(line)
-        tail = f"  total wall {r['wall_s']:.1f} s = {r['sim_s_per_wall_s']:.2f} sim s per wall s"
+        tail = f"  total CPU {r['wall_s']:.1f} s = {r['sim_s_per_wall_s']:.2f} sim s per CPU s"
         if b:
-            tail = (f"  total wall {b['wall_s']:.1f} -> {r['wall_s']:.1f} s; sim s per wall s "
+            tail = (f"  total CPU {b['wall_s']:.1f} -> {r['wall_s']:.1f} s; sim s per CPU s "
                     f"{b['sim_s_per_wall_s']:.2f} -> {r['sim_s_per_wall_s']:.2f} "
                     f"({r['sim_s_per_wall_s'] / b['sim_s_per_wall_s']:.1f}x); solver iterations "
                     f"{b['solver_iterations']} -> {r['solver_iterations']}")

@@ -41,14 +41,14 @@ class Insertion(Task):
     name = "insertion"
     default_duration_s = 11.5  # paper, Fig. 7
     scene_attributes = ("rack_xy", "holder_xy")
+    # hidden, (low, high) of a uniform draw: all of it in plain sight (nothing invisible
+    # here yet: this task does not need touch)
+    seen = {"marker_along_m": (-0.012, 0.012), "marker_across_m": (-0.006, 0.006), "marker_yaw_rad": (-0.35, 0.35)}
 
     def __init__(self, rng: np.random.Generator, **kw: Any):
         super().__init__(rng, **kw)
-        self.hidden = {
-            "marker_along_m": float(rng.uniform(-0.012, 0.012)),
-            "marker_across_m": float(rng.uniform(-0.006, 0.006)),
-            "marker_yaw_rad": float(rng.uniform(-0.35, 0.35)),
-        }
+        self.hidden = {key: float(rng.uniform(*self.seen[key]))
+                       for key in ("marker_along_m", "marker_across_m", "marker_yaw_rad")}
         self.rack_xy = np.array([0.30, 0.06])
         self.holder_xy = np.array([0.33 + rng.uniform(-0.01, 0.01), -0.08 + rng.uniform(-0.01, 0.01)])
         self.inserted_s = 0.0

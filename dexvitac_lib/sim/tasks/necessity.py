@@ -23,6 +23,11 @@ import pybullet as p
 
 from ...errors import ConfigError
 
+CONTACT_TOLERANCE_S = 0.04
+"""How closely a replayed demonstration's first contacts must match the recording's: the
+recorded contact flags are per 60 Hz tactile frame (flagged when any 1 kHz sample in it
+touched, stamped at the frame's end), so a first contact is known to one frame (16.7 ms);
+a dropped frame can hide one more; 40 ms covers two frames and a step."""
 PIXEL_TOLERANCE = 8
 """A pixel counts as changed when a channel differs by more than this (0-255): above the
 renderer's anti-aliasing and shading jitter of an unchanged scene."""
@@ -58,21 +63,40 @@ def demo_episode(name: str, seed: int, *, blind: bool = False, operator: str | N
     return _play(_task(name, seed, blind=blind, operator=operator), seed)
 
 
-def replay_demonstration(sim_episode, *, blind: bool = False) -> DemoResult:
+def replay_demonstration(sim_episode, *, blind: bool = False, duration_s: float | None = None) -> DemoResult:
     """Play a recorded episode's demonstrator again in its scene rebuilt from the sidecar
     alone (``rig.rebuild_scene``: recorded placements, hidden parameters and the
     demonstrator's generators, no seed), without sensor models. With the same physics
     this is the same person's same motions: the outcome and the contacts should repeat.
-    ``DemoResult.first_contact_s`` gives, per finger, when its pad first touched."""
+    ``DemoResult.first_contact_s`` gives, per finger, when its pad first touched.
+    ``duration_s``: stop there (as ``run_episode(duration_s=...)``); None: to the end."""
     from ..rig import scene_from_episode
     from .base import Task
 
     scene = sim_episode if isinstance(sim_episode, dict) and "objects" in sim_episode \
         else scene_from_episode(sim_episode)
-    return _play(Task.from_scene(scene, blind=blind), -1)
+    return _play(Task.from_scene(scene, blind=blind), -1, duration_s)
 
 
-def _play(task, seed: int) -> DemoResult:
+def recorded_first_contact(bag_dir) -> np.ndarray:
+    """(5,) s: per finger, the true time of the episode's first recorded tactile frame
+    flagged in contact (``tactile_truth.npz`` + ``truth.parquet``); NaN: never."""
+    from ... import truth
+
+    tt = truth.read_tactile_truth(bag_dir)
+    rows = truth.read_truth(bag_dir)
+    if tt is None or rows is None:
+        raise ConfigError(f"{bag_dir}: no tactile_truth.npz / truth.parquet (not a simulated episode)")
+    t = rows[rows["stream"] == "tactile"].sort_values("index")["t_true_ns"].to_numpy() / 1e9
+    out = np.full(tt["contact"].shape[1], np.nan)
+    for i in range(out.size):
+        hit = np.nonzero(tt["contact"][:, i])[0]
+        if hit.size:
+            out[i] = t[hit[0]]
+    return out
+
+
+def _play(task, seed: int, duration_s: float | None = None) -> DemoResult:
     from .. import world
     from ..human_hand import HandParams, HumanHand
     from ..tactile import hand_touch
@@ -85,7 +109,8 @@ def _play(task, seed: int) -> DemoResult:
         hand = HumanHand(client, HandParams())
         task.build(client, hand)
         dt_ns = int(round(world.timestep(client) * 1e9))
-        n_max = int(np.ceil(task.duration_s * 1.5 * 1e9 / dt_ns))  # as the rig: RigConfig.max_duration_factor
+        limit_s = task.duration_s * 1.5 if duration_s is None else float(duration_s)  # as the rig
+        n_max = int(np.ceil(limit_s * 1e9 / dt_ns))
         touch = np.zeros(5)
         t = 0.0
         for k in range(1, n_max + 1):
