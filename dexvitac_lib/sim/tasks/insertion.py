@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from .base import (TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box,
-                   make_compound, min_jerk, quat_from_euler, quat_to_matrix)
+from ..human_hand import HandParams
+from .base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task,
+                   Tremor, make_box, make_compound, min_jerk, pinch_prediction, quat_from_euler, quat_to_matrix)
 
 MARKER_RADIUS_M = 0.007
 MARKER_LENGTH_M = 0.11
@@ -39,14 +40,15 @@ class Insertion(Task):
 
     name = "insertion"
     default_duration_s = 11.5  # paper, Fig. 7
+    scene_attributes = ("rack_xy", "holder_xy")
+    # hidden, (low, high) of a uniform draw: all of it in plain sight (nothing invisible
+    # here yet: this task does not need touch)
+    seen = {"marker_along_m": (-0.012, 0.012), "marker_across_m": (-0.006, 0.006), "marker_yaw_rad": (-0.35, 0.35)}
 
     def __init__(self, rng: np.random.Generator, **kw: Any):
         super().__init__(rng, **kw)
-        self.hidden = {
-            "marker_along_m": float(rng.uniform(-0.012, 0.012)),
-            "marker_across_m": float(rng.uniform(-0.006, 0.006)),
-            "marker_yaw_rad": float(rng.uniform(-0.35, 0.35)),
-        }
+        self.hidden = {key: float(rng.uniform(*self.seen[key]))
+                       for key in ("marker_along_m", "marker_across_m", "marker_yaw_rad")}
         self.rack_xy = np.array([0.30, 0.06])
         self.holder_xy = np.array([0.33 + rng.uniform(-0.01, 0.01), -0.08 + rng.uniform(-0.01, 0.01)])
         self.inserted_s = 0.0
@@ -151,6 +153,10 @@ class Insertion(Task):
         # close fast enough to be holding it well within the grip phase (0.14 T)
         close = max(0.02 * op.speed, (s_open - 2 * MARKER_RADIUS_M) / (0.06 * self.duration_s))
         self._squeeze = Squeeze(s_open, close_speed_m_s=close, gain_m_per_n_s=0.004)
+        # blind: the marker's width as the camera shows it; a rigid cylinder on a flat pad
+        # touches along a line (two manifold points of the pad's stiffness)
+        self._width_seen = 2 * MARKER_RADIUS_M + self.vision_rng.normal(0.0, CAMERA_SIZE_ERROR_M)
+        self._k_model = 2 * HandParams().pad_stiffness
         self._tremor = Tremor(rng, op.tremor_m)
         hole = np.r_[self.holder_xy + rng.normal(0.0, op.aim_error_m * 0.7, 2), 0.0]
         self._hole_seen = hole[:2]
@@ -173,7 +179,11 @@ class Insertion(Task):
         K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
         return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
 
+    def predicted_touch(self, hand) -> np.ndarray:
+        return pinch_prediction(hand, self._axis, self._width_seen, self._k_model)
+
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
+        touch = self.sense(hand, touch)
         ph = self._phases
         k = int(np.clip(np.searchsorted(ph, t_s, side="right") - 1, 0, len(ph) - 2))
         a = min_jerk((t_s - ph[k]) / (ph[k + 1] - ph[k]))
