@@ -172,64 +172,80 @@ def _neighbour_any(mask: np.ndarray) -> np.ndarray:
 _PAD_OF = np.repeat(np.arange(TACTILE_SHAPE[0]), TACTILE_SHAPE[1] * TACTILE_SHAPE[2])
 
 
-def _track(raw: np.ndarray, nan: np.ndarray, base: np.ndarray, sigma: np.ndarray, cfg: DenoiseConfig) -> np.ndarray:
-    """The dynamic baseline, frame by frame, on flat (N, 640) taxels (see module doc).
+class _Tracker:
+    """The dynamic baseline of flat (640,) taxels, one frame at a time (see module doc).
 
     Per pad, a common-mode offset (the pad's temperature moves all its taxels): the
     clipped mean residual of its free taxels, followed with time constant tau_common_s;
     it goes on during contacts, which cover a minority of the pad. Per taxel, an
     alpha-beta tracker of level and drift rate (critically damped, Benedict-Bordner
     gains): a linear drift is followed without lag; a frozen taxel goes on at its rate.
+    Offline (:func:`denoise_episode`) and online (:class:`StreamingDenoiser`) denoising
+    share this one recursion, so their outputs are identical.
     """
-    n, k = raw.shape
-    pads = TACTILE_SHAPE[0]
-    alpha = 1.0 - np.exp(-1.0 / (cfg.tau_s * cfg.frame_hz))
-    beta = alpha**2 / (2.0 - alpha)
-    alpha_c = 1.0 - np.exp(-1.0 / (cfg.tau_common_s * cfg.frame_hz))
-    min_free = k // pads // 4
-    on, off, clip = cfg.on_sigma * sigma, cfg.off_sigma * sigma, 3.0 * sigma
-    max_iso = max(int(round(cfg.max_isolated_s * cfg.frame_hz)), 1)
-    frame_has_nan = nan.any(axis=1)
-    out = np.empty((n, k))
-    loaded = np.zeros(k, bool)
-    near = nobody = np.zeros(k, bool)  # never written in place
-    iso = np.zeros(k, np.int64)
-    b, v = base.astype(np.float64).copy(), np.zeros(k)
-    for t in range(n):  # a recursion over time; vectorised over the 640 taxels
-        ok = ~nan[t] if frame_has_nan[t] else None
-        bp = b + v
-        e = raw[t] - bp
-        free = ~(loaded | near)
+
+    def __init__(self, base: np.ndarray, sigma: np.ndarray, cfg: DenoiseConfig):
+        k = base.size
+        self.alpha = 1.0 - np.exp(-1.0 / (cfg.tau_s * cfg.frame_hz))
+        self.beta = self.alpha**2 / (2.0 - self.alpha)
+        self.alpha_c = 1.0 - np.exp(-1.0 / (cfg.tau_common_s * cfg.frame_hz))
+        self.min_free = k // TACTILE_SHAPE[0] // 4
+        self.on, self.off, self.clip = cfg.on_sigma * sigma, cfg.off_sigma * sigma, 3.0 * sigma
+        self.max_iso = max(int(round(cfg.max_isolated_s * cfg.frame_hz)), 1)
+        self.loaded = np.zeros(k, bool)
+        self._nobody = np.zeros(k, bool)  # never written in place
+        self.near = self._nobody
+        self.iso = np.zeros(k, np.int64)
+        self.b, self.v = base.astype(np.float64).copy(), np.zeros(k)
+
+    def step(self, raw: np.ndarray, nan: np.ndarray, frame_has_nan: bool) -> np.ndarray:
+        """The baseline (640,) for one raw frame (640,) with its NaN mask."""
+        pads = TACTILE_SHAPE[0]
+        ok = ~nan if frame_has_nan else None
+        bp = self.b + self.v
+        e = raw - bp
+        free = ~(self.loaded | self.near)
         if ok is not None:
             e[~ok] = 0.0
             free &= ok
         # clipped mean: a ghost or the rim of a touch must not drag the pad along
         count = free.reshape(pads, -1).sum(axis=1)
-        cm = (np.clip(e, -clip, clip) * free).reshape(pads, -1).sum(axis=1) / np.maximum(count, 1)
-        shift = (alpha_c * cm * (count >= min_free))[_PAD_OF]
+        cm = (np.clip(e, -self.clip, self.clip) * free).reshape(pads, -1).sum(axis=1) / np.maximum(count, 1)
+        shift = (self.alpha_c * cm * (count >= self.min_free))[_PAD_OF]
         bp += shift
         e -= shift
-        loaded = (e > on) | (loaded & (e > off))
+        loaded = (e > self.on) | (self.loaded & (e > self.off))
         if ok is not None:
             e[~ok] = 0.0
             loaded &= ok
-        near = _neighbour_any(loaded.reshape(TACTILE_SHAPE)).reshape(-1) if loaded.any() else nobody
+        near = _neighbour_any(loaded.reshape(TACTILE_SHAPE)).reshape(-1) if loaded.any() else self._nobody
         # a lone taxel loaded for long is drift or a ghost, not a touch: re-zero it
-        iso = (iso + 1) * (loaded & ~near)
-        snap = iso > max_iso
+        self.iso = (self.iso + 1) * (loaded & ~near)
+        snap = self.iso > self.max_iso
         if snap.any():
-            v[snap] += e[snap] / max_iso  # the residual built up while frozen: the missed rate
-            bp[snap] = raw[t, snap]
+            self.v[snap] += e[snap] / self.max_iso  # the residual built up while frozen: the missed rate
+            bp[snap] = raw[snap]
             e[snap] = 0.0
             loaded &= ~snap
-            iso[snap] = 0
-        out[t] = bp
+            self.iso[snap] = 0
+        out = bp.copy()
         upd = ~(loaded | near)
         if ok is not None:
             upd &= ok
         ae = e * upd
-        b = bp + alpha * ae
-        v += beta * ae
+        self.b = bp + self.alpha * ae
+        self.v += self.beta * ae
+        self.loaded, self.near = loaded, near
+        return out
+
+
+def _track(raw: np.ndarray, nan: np.ndarray, base: np.ndarray, sigma: np.ndarray, cfg: DenoiseConfig) -> np.ndarray:
+    """The dynamic baseline of (N, 640) flat taxel frames (:class:`_Tracker` over time)."""
+    tracker = _Tracker(base, sigma, cfg)
+    frame_has_nan = nan.any(axis=1)
+    out = np.empty(raw.shape)
+    for t in range(raw.shape[0]):  # a recursion over time; vectorised over the 640 taxels
+        out[t] = tracker.step(raw[t], nan[t], bool(frame_has_nan[t]))
     return out
 
 
@@ -281,6 +297,73 @@ def denoise_episode(force: np.ndarray, config: DenoiseConfig | None = None, vari
         clean[_short_runs(clean.reshape(n, -1) > 0, min_run).reshape(clean.shape)] = 0.0
     return DenoiseResult(clean.astype(np.float32), baseline.astype(np.float32), eps.astype(np.float32),
                          sigma.astype(np.float32), nan_mask, variant)
+
+
+class StreamingDenoiser:
+    """Eq. 4 online, frame by frame, with the offline parameters: its output equals
+    :func:`denoise_episode` (``min_active_s`` must be 0: that option looks ahead).
+
+    The initial baseline and noise sigma need ``init_frames`` frames (the hand starts
+    free, as a real system tares its sensors at start-up), so :meth:`push` returns no
+    frame until then, all of them at once when the window is full, and one per frame
+    afterwards. :meth:`flush` denoises a window left incomplete (a short episode).
+
+    Args:
+        config: the offline settings (DenoiseConfig); variant: "dynamic" or "static".
+    """
+
+    def __init__(self, config: DenoiseConfig | None = None, variant: str = "dynamic"):
+        self.cfg = config or DenoiseConfig()
+        if variant not in VARIANTS:
+            raise ConfigError(f"unknown denoising variant '{variant}' (choose from {VARIANTS})")
+        if self.cfg.min_active_s > 0:
+            raise ConfigError("StreamingDenoiser: min_active_s > 0 needs future frames; use denoise_episode")
+        self.variant = variant
+        self._head: list[np.ndarray] = []
+        self._tracker: _Tracker | None = None
+        self.base = self.sigma = self.eps = None
+        self.frames = 0
+
+    @property
+    def ready(self) -> bool:
+        """True once the initial window is in (each push then returns its own frame)."""
+        return self.eps is not None
+
+    def _start(self) -> np.ndarray:
+        head = np.stack(self._head)
+        self._head = []
+        base, sigma = _initial(head, self.cfg)
+        self.base, self.sigma, self.eps = base, sigma, self.cfg.k_sigma * sigma
+        self._tracker = _Tracker(base.reshape(-1), sigma.reshape(-1), self.cfg)
+        return np.concatenate([self._clean(f) for f in head])
+
+    def _clean(self, raw: np.ndarray) -> np.ndarray:
+        nan = ~np.isfinite(raw)
+        if self.variant == "static":
+            base = self.base
+        else:
+            base = self._tracker.step(raw.reshape(-1), nan.reshape(-1), bool(nan.any())).reshape(TACTILE_SHAPE)
+        return np.maximum(0.0, np.where(nan, 0.0, raw - base - self.eps)).astype(np.float32)[None]
+
+    def push(self, frame: np.ndarray) -> np.ndarray:
+        """One raw frame (5,8,16) N -> the frames cleaned by it, (k,5,8,16) float32 N
+        (k = 0 while the initial window fills, init_frames when it is full, else 1)."""
+        raw = np.asarray(frame, np.float64)
+        if raw.shape != TACTILE_SHAPE:
+            raise ValueError(f"expected a tactile frame of shape {TACTILE_SHAPE}, got {raw.shape}")
+        self.frames += 1
+        if self.ready:
+            return self._clean(raw)
+        self._head.append(raw)
+        if len(self._head) < self.cfg.init_frames:
+            return np.zeros((0, *TACTILE_SHAPE), np.float32)
+        return self._start()
+
+    def flush(self) -> np.ndarray:
+        """The frames of an incomplete initial window, denoised on what there is."""
+        if self.ready or not self._head:
+            return np.zeros((0, *TACTILE_SHAPE), np.float32)
+        return self._start()
 
 
 def metrics(pred: np.ndarray, truth_force: np.ndarray, truth_contact: np.ndarray | None = None,
