@@ -423,6 +423,14 @@ class SimHand:
                                           forces=self._act_force,
                                           physicsClientId=self.client)
 
+    def set_actuator_force_limits(self, torques: np.ndarray) -> None:
+        """The largest torque (N m) each actuator's drive may apply ``(n_actuators,)``:
+        the position servo saturates there (a force-limited hand)."""
+        t = np.asarray(torques, float)
+        if t.shape != (len(self.spec.actuators),) or np.any(t < 0) or not np.all(np.isfinite(t)):
+            raise ValueError(f"hand {self.spec.name}: need {len(self.spec.actuators)} finite torques >= 0, got {t}")
+        self._act_force = [float(x) for x in t]
+
     def joint_angles(self) -> np.ndarray:
         """All movable joint angles ``(n_joints,)`` rad, spec order."""
         st = self._p.getJointStates(self.body, self._mov, physicsClientId=self.client)

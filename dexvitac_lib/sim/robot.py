@@ -90,6 +90,119 @@ def camera_mount(kin: HandKinematics) -> tuple[np.ndarray, np.ndarray]:
     return pos, Rotation.from_matrix(np.column_stack([x, np.cross(z, x), z])).as_quat()
 
 
+# ------------------------------------------------------------ the hand's servo model ----
+FORCE_SET_MAX = 1000
+"""The RH56's per-actuator force threshold (register FORCE_SET, as the vendor documents
+it) and its force reading (FORCE_ACT) are integers 0..1000, in the hand's own units."""
+NEWTONS_PER_FORCE_UNIT: dict[str, float] = {
+    # Fingertip force per FORCE unit, from the linear fits of a force-meter calibration of an
+    # RH56DFX (Correll lab, rh56_controller, 2025): index 0.00748, middle 0.00645, thumb bend
+    # 0.01255 N/unit (about 7 N, 6.5 N and 13 N at 1000; offsets under 0.4 N, dropped). Ring
+    # and little were not measured: the index's figure; thumb rotation: the thumb bend's.
+    "thumb_yaw": 0.01255, "thumb_pitch": 0.01255, "index_proximal": 0.00748, "middle_proximal": 0.00645,
+    "ring_proximal": 0.00748, "little_proximal": 0.00748,
+}
+FINGER_ACTUATOR = {"thumb": "thumb_pitch", "index": "index_proximal", "middle": "middle_proximal",
+                   "ring": "ring_proximal", "little": "little_proximal"}
+"""The actuator that presses each finger's pad (thumb: its bend)."""
+
+
+@dataclass(frozen=True)
+class HandServoConfig:
+    """The Inspire hand's force-limited position servo (see :class:`RobotPlatform`).
+
+    Attributes:
+        force_limit: cap each actuator's drive at its FORCE_SET threshold (the real
+            hand's force-control setting); False = the stiff legacy servo (URDF efforts).
+        force_set: threshold per actuator (ACTUATORS order) or one for all, 0..1000
+            FORCE units. 400 = 3.0 N at the index, 5.0 N at the thumb (NEWTONS_PER_FORCE_UNIT):
+            inside the contact bands of the four tasks (erasing 1-9 N, fruit crush >= 4.3 N),
+            as an operator would set it for delicate work; the hand's own range is 0..1000.
+        compliance_n_per_mm: fingertip stiffness of the servo along the pad normal, or 0 for
+            none. The RH56's lead-screw linear actuators do not back-drive; what gives is the
+            linkage (plastic rods, pins) and backlash. Not published: 2 N/mm is our estimate
+            (a 3 N press sinks 1.5 mm, the order of the +-0.2 mm repeatability times the
+            linkage's lever ratio ~5 plus play).
+        force_gain: FTF force loop (force-target actions) closure rate per newton of error,
+            rad/(N s). With the pads' ~12 kN/m contact stiffness at a ~0.08 m lever (about
+            1 kN/rad) 0.05 gives a ~20 ms time constant, under the 60 Hz action period.
+        contact_n: a pad reading above this (N) is in contact (the force loop engages).
+    """
+
+    force_limit: bool = True
+    force_set: int | tuple[int, ...] = 400
+    compliance_n_per_mm: float = 2.0
+    force_gain: float = 0.05
+    contact_n: float = 0.1
+
+    def __post_init__(self) -> None:
+        fs = np.atleast_1d(np.asarray(self.force_set))
+        if np.any(fs < 0) or np.any(fs > FORCE_SET_MAX):
+            raise ConfigError(f"HandServoConfig.force_set must lie in 0..{FORCE_SET_MAX}, got {self.force_set}")
+        if self.compliance_n_per_mm < 0 or self.force_gain < 0 or self.contact_n <= 0:
+            raise ConfigError("HandServoConfig: compliance_n_per_mm, force_gain >= 0 and contact_n > 0 required")
+
+
+@dataclass(frozen=True)
+class AdmittanceConfig:
+    """Cartesian admittance of the arm on the hand's sensed contact force (the pads' sum).
+
+    ``M x'' + D x' + K x = F - F_ref``: ``x`` is an offset (world, m) added to the
+    commanded flange position, ``F`` the force the pads feel on the hand and ``F_ref`` the
+    force to hold (force-target actions; 0 otherwise), updated at ``rate_hz``.
+
+    Attributes:
+        enabled: False = the stiff position-controlled arm.
+        mass_kg, stiffness_n_per_m, damping_ratio: the virtual dynamics. xArm's impedance
+            mode takes M in 0.02..1 kg and K in 0..2000 N/m (its user manual's
+            ``set_impedance_mbk`` limits); K = 300 N/m turns a 10 mm over-press into 3 N
+            instead of tens of newtons; M = 0.5 kg, critically damped (D = 2 sqrt(K M)).
+        tracking_stiffness_n_per_m: K while a force target is held (a weak spring keeps the
+            offset from drifting; the force error does the work).
+        rate_hz: 250 Hz, xArm's servo cycle (RealMan's force loop is 200-1000 Hz).
+        max_offset_m: the offset is bounded (a safety limit, as real force modes have).
+    """
+
+    enabled: bool = True
+    mass_kg: float = 0.5
+    stiffness_n_per_m: float = 300.0
+    damping_ratio: float = 1.0
+    tracking_stiffness_n_per_m: float = 20.0
+    rate_hz: float = 250.0
+    max_offset_m: float = 0.04
+
+    def __post_init__(self) -> None:
+        if not (0.02 <= self.mass_kg <= 1.0 and 0 <= self.stiffness_n_per_m <= 2000 and self.damping_ratio > 0):
+            raise ConfigError("AdmittanceConfig: mass_kg in [0.02, 1], stiffness_n_per_m in [0, 2000] "
+                              "(xArm's impedance limits), damping_ratio > 0 required")
+        if not 50 <= self.rate_hz <= 1000 or self.max_offset_m <= 0 or self.tracking_stiffness_n_per_m < 0:
+            raise ConfigError("AdmittanceConfig: rate_hz in [50, 1000], max_offset_m > 0 required")
+
+
+class ArmAdmittance:
+    """The admittance state (offset and its rate, world frame, m and m/s)."""
+
+    def __init__(self, cfg: AdmittanceConfig):
+        self.cfg = cfg
+        self.x = np.zeros(3)
+        self.v = np.zeros(3)
+
+    def update(self, force: np.ndarray, force_ref: np.ndarray, dt: float) -> np.ndarray:
+        """Integrate one control period with the sensed force on the hand ``force`` (3,) N
+        and the force to hold ``force_ref`` (3,) N; returns the offset (3,) m."""
+        c = self.cfg
+        k = c.tracking_stiffness_n_per_m if np.any(force_ref) else c.stiffness_n_per_m
+        d = 2.0 * c.damping_ratio * np.sqrt(max(c.stiffness_n_per_m, 1.0) * c.mass_kg)
+        a = (np.asarray(force) - np.asarray(force_ref) - d * self.v - k * self.x) / c.mass_kg
+        self.v += a * dt  # semi-implicit Euler: stable for these gains at >= 50 Hz
+        self.x += self.v * dt
+        n = np.linalg.norm(self.x)
+        if n > c.max_offset_m:
+            self.x *= c.max_offset_m / n
+            self.v[:] = 0.0
+        return self.x
+
+
 @dataclass
 class RobotAction:
     """One command: flange pose in the arm base frame (pos (3,) m, quat (4,) xyzw) and
@@ -117,7 +230,8 @@ class RobotPlatform:
     def __init__(self, client: int, robot: str | RobotConfig, urdf_dir: str | Path, *,
                  base_pos=None, base_quat=None, no_collision_with: tuple[int, ...] = (),
                  camera: FisheyeIntrinsics | None = None, tactile: TactileSensorConfig | None = None,
-                 rng: np.random.Generator | None = None, hand_params: HandParams = HandParams()):
+                 rng: np.random.Generator | None = None, hand_params: HandParams = HandParams(),
+                 hand_servo: HandServoConfig | None = None, admittance: AdmittanceConfig | None = None):
         import pybullet_data
 
         self.client = client
@@ -187,6 +301,7 @@ class RobotPlatform:
         self._next_frame_ns = self._frame_period_ns
         self.last_frame = None
         self.true_force = np.zeros((len(FINGERS),) + self.board.bias_counts.shape[1:])
+        self._setup_controllers(hand_servo, admittance)
         self.reset(np.clip(np.zeros(len(self.joints)), self.lower, self.upper), self.kin.lower)
 
     # ------------------------------------------------------------------ frames
@@ -242,6 +357,119 @@ class RobotPlatform:
         p.setJointMotorControlArray(self.arm, self.joints, p.POSITION_CONTROL, targetPositions=q_arm.tolist(),
                                     forces=self._arm_force, physicsClientId=self.client)
         self.hand.set_actuator_targets(np.clip(np.asarray(hand, float), self.kin.lower, self.kin.upper))
+
+    # ------------------------------------------------------------------ low-level control
+    def _setup_controllers(self, hand_servo: HandServoConfig | None, admittance: AdmittanceConfig | None) -> None:
+        c = self.client
+        self.servo = hand_servo
+        self.admittance = ArmAdmittance(admittance) if admittance is not None and admittance.enabled else None
+        acts = self.spec.actuators
+        self._act_joint = [self.hand.joint_index[a] for a in acts]
+        # lever of each actuator to its pad (finger actuators) at the camera's aim posture
+        a_mid = self.kin.lower + AIM_CLOSURE * (self.kin.upper - self.kin.lower)
+        self.hand.reset(a_mid)
+        self.lever_m = np.full(len(acts), 0.08)
+        for f, a in FINGER_ACTUATOR.items():
+            if a in acts and f in self.hand.pad_link:
+                j = self.hand.joint_index[a]
+                axis_pos = np.array(p.getLinkState(self.hand.body, j, computeForwardKinematics=True,
+                                                   physicsClientId=c)[4])
+                self.lever_m[acts.index(a)] = float(np.linalg.norm(self.hand.pad_frame(f)[0] - axis_pos))
+        self.n_per_unit = np.array([NEWTONS_PER_FORCE_UNIT.get(a, 0.0075) for a in acts])
+        if hand_servo is not None and hand_servo.force_limit:
+            fs = np.broadcast_to(np.asarray(hand_servo.force_set, float), (len(acts),))
+            self.force_set = fs.copy()
+            self.hand.set_actuator_force_limits(fs * self.n_per_unit * self.lever_m)  # saturates at the threshold
+        else:
+            self.force_set = None
+        self._finger_act = {f: acts.index(a) for f, a in FINGER_ACTUATOR.items()
+                            if a in acts and f in self.hand.pad_link}
+        self._force_offset = np.zeros(len(acts))
+        self._arm_offset_q = np.zeros(len(self.joints))
+        self._ctrl_k = 0
+        self._adm_every = (max(1, int(round(1.0 / (admittance.rate_hz * self._dt_ns * 1e-9))))
+                           if self.admittance is not None else 0)
+        movable = [i for i in range(p.getNumJoints(self.arm, physicsClientId=c))
+                   if p.getJointInfo(self.arm, i, physicsClientId=c)[2] != p.JOINT_FIXED]
+        self._jac_cols = [movable.index(j) for j in self.joints]
+        self._movable = movable
+
+    def actuator_torques(self) -> np.ndarray:
+        """(n_actuators,) N m the hand's drives apply this step."""
+        st = p.getJointStates(self.hand.body, self._act_joint, physicsClientId=self.client)
+        return np.array([s[3] for s in st])
+
+    def hand_force_readings(self) -> np.ndarray:
+        """(n_actuators,) the hand's force readings as the real one reports them (FORCE_ACT,
+        0..1000 FORCE units): the drive's load as a force at its pad."""
+        n = np.abs(self.actuator_torques()) / self.lever_m
+        return np.clip(np.rint(n / self.n_per_unit), 0, FORCE_SET_MAX).astype(np.int32)
+
+    def contact_force(self) -> np.ndarray:
+        """(3,) N, world: the force the pads feel on the hand (sum over pads of the
+        normal force, pushing each pad inwards along its -z)."""
+        tot = self.touch()
+        out = np.zeros(3)
+        for i, f in enumerate(FINGERS):
+            if tot[i] > 0 and f in self.hand.pad_link:
+                R = np.array(p.getMatrixFromQuaternion(self.hand.pad_frame(f)[1].tolist())).reshape(3, 3)
+                out -= tot[i] * R[:, 2]
+        return out
+
+    def pad_normals(self) -> np.ndarray:
+        """(5, 3) world unit normals (+z, outward) of the pads, FINGERS order (0 if absent)."""
+        out = np.zeros((len(FINGERS), 3))
+        for i, f in enumerate(FINGERS):
+            if f in self.hand.pad_link:
+                out[i] = np.array(p.getMatrixFromQuaternion(self.hand.pad_frame(f)[1].tolist())).reshape(3, 3)[:, 2]
+        return out
+
+    def _arm_jacobian(self) -> np.ndarray:
+        q_all = [s[0] for s in p.getJointStates(self.arm, self._movable, physicsClientId=self.client)]
+        z = [0.0] * len(q_all)
+        jl, _ = p.calculateJacobian(self.arm, self.ee, [0.0, 0.0, 0.0], q_all, z, z, physicsClientId=self.client)
+        return np.asarray(jl)[:, self._jac_cols]
+
+    def control_step(self, q_arm: np.ndarray, hand: np.ndarray, force_target: np.ndarray | None = None) -> None:
+        """One physics step under the low-level controllers (1 kHz), then :meth:`step`.
+
+        Args:
+            q_arm: (dof,) arm joint targets, rad (the position command).
+            hand: (n_actuators,) hand actuator targets, rad.
+            force_target: (5,) N per pad (FINGERS order) to hold on contact, NaN or <= 0 =
+                none (force-target actions), or None.
+        Arm: with admittance, every 1/rate_hz the offset is integrated from
+        :meth:`contact_force` and mapped to joints through the flange Jacobian (damped
+        least squares). Hand: the servo's compliance moves each target back by its load
+        over the stiffness; on a pad in contact with a force target, an FTF-style integral
+        loop moves its actuator to hold that force (every step: 1 kHz).
+        """
+        hand = np.asarray(hand, float).copy()
+        tgt = None if force_target is None else np.nan_to_num(np.asarray(force_target, float), nan=0.0)
+        if self.admittance is not None and self._ctrl_k % self._adm_every == 0:
+            f_ref = np.zeros(3)
+            if tgt is not None and np.any(tgt > 0):
+                f_ref = -(np.clip(tgt, 0, None)[:, None] * self.pad_normals()).sum(axis=0)
+            dx = self.admittance.update(self.contact_force(), f_ref, self._adm_every * self._dt_ns * 1e-9)
+            J = self._arm_jacobian()
+            self._arm_offset_q = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(3), dx)
+        self._ctrl_k += 1
+        s = self.servo
+        if s is not None:
+            dt = self._dt_ns * 1e-9
+            touch = self.touch()
+            for f, i in self._finger_act.items():
+                fi = FINGERS.index(f)
+                if tgt is not None and tgt[fi] > 0 and touch[fi] > s.contact_n:
+                    self._force_offset[i] += s.force_gain * (tgt[fi] - touch[fi]) * dt
+                else:  # no target or no contact: back to the position command
+                    self._force_offset[i] *= 0.98
+            hand = hand + self._force_offset
+            if s.compliance_n_per_mm > 0:
+                k_rad = s.compliance_n_per_mm * 1e3 * self.lever_m**2  # N m / rad at the drive
+                hand = hand - self.actuator_torques() / k_rad
+        self.act_joints(np.asarray(q_arm, float) + self._arm_offset_q, hand)
+        self.step()
 
     def act(self, action: RobotAction) -> np.ndarray:
         """Move towards an end-effector pose (arm base frame) and hand actuators: IK in a

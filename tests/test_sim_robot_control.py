@@ -1,0 +1,56 @@
+"""The robot's low-level control (issue #12): the hand's force limit holds, the arm's
+admittance keeps a press inside a force band."""
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from dexvitac_lib.retarget.handmodel import MIN_SOLVER_ITERATIONS
+from dexvitac_lib.sim import world
+from dexvitac_lib.sim.robot import FINGER_ACTUATOR, AdmittanceConfig, HandServoConfig, RobotPlatform
+from dexvitac_lib.sim.tasks.base import LowPass, make_box
+from dexvitac_lib.streams import FINGERS
+
+MARGIN = 0.15
+"""Allowed excess over the threshold of the 20 ms low-passed pad force (the tasks judge
+forces low-passed so; single 1 ms solver steps at impact reach ~2x, as the real hand's
+overshoot at speed does)."""
+
+
+def close_on_block(servo, finger: str, tmp_path) -> tuple[float, float, int]:
+    """Close one finger at full command onto a rigid block placed at 45 % of its travel;
+    returns (peak low-passed pad force N, threshold N at the pad, last force reading)."""
+    c = world.connect(solver_iterations=MIN_SOLVER_ITERATIONS)
+    try:
+        plat = RobotPlatform(c, "inspire_xarm6", tmp_path, hand_servo=servo)
+        q, lo, hi = plat.arm_angles(), plat.kin.lower, plat.kin.upper
+        i = plat.spec.actuators.index(FINGER_ACTUATOR[finger])
+        a = lo.copy()
+        a[i] = lo[i] + 0.45 * (hi[i] - lo[i])
+        plat.hand.reset(a)
+        pos, quat = plat.hand.pad_frame(finger)
+        normal = np.array(p.getMatrixFromQuaternion(quat.tolist())).reshape(3, 3)[:, 2]
+        plat.reset(q, lo)
+        make_box(c, (0.01, 0.01, 0.01), pos + normal * 0.0095, quat)  # face 0.5 mm beyond the pad
+        lp, peak = LowPass(), 0.0
+        for k in range(1500):
+            cmd = lo.copy()
+            cmd[i] = lo[i] + (hi[i] - lo[i]) * min(1.0, k / 300)  # a 0.3 s full close
+            plat.control_step(q, cmd)
+            peak = max(peak, lp(float(plat.touch()[FINGERS.index(finger)])))
+        threshold = float(plat.force_set[i] * plat.n_per_unit[i]) if plat.force_set is not None else np.inf
+        reading = int(plat.hand_force_readings()[i])
+        plat.close()
+    finally:
+        world.disconnect(c)
+    return peak, threshold, reading
+
+
+@pytest.mark.parametrize("finger", ["index", "thumb"])
+def test_force_limit_holds_against_a_rigid_block(finger, tmp_path):
+    peak, threshold, reading = close_on_block(HandServoConfig(force_set=400), finger, tmp_path)
+    assert 0.3 * threshold < peak <= (1 + MARGIN) * threshold, (peak, threshold)
+    assert reading == 400  # the drive sits at its threshold, as FORCE_ACT reports it
+    stiff, _, _ = close_on_block(None, finger, tmp_path)  # the legacy servo: no limit
+    assert stiff > (1 + MARGIN) * threshold, stiff
