@@ -145,15 +145,19 @@ def _fruit_episode(tmp_path, press: bool):
 
 
 def test_replay_outcome_is_decided_by_physics(tmp_path):
-    """Same scene, same judge: hovering over a fruit leaves it untouched, pressing the
-    palm into it crushes it (its hidden threshold is exceeded by the contact force)."""
+    """Same scene, same judge: hovering over a fruit leaves it untouched; pressing the
+    palm 10 cm into it crushes it on the stiff arm (its hidden threshold is exceeded by
+    the contact force), while the compliant arm (admittance on the wrist force) yields."""
+    stiff = {"hand_servo": None, "admittance": None}
     results = []
     for press in (False, True):
         rt, bag = _fruit_episode(tmp_path, press)
-        results.append(replay_episode(rt, bag, robot="inspire_xarm6"))
+        results.append(replay_episode(rt, bag, robot="inspire_xarm6", controllers=stiff))
     hover, pressed = results
     assert hover["task"] == "fruit" and hover["steps"] == 1000
     assert not hover["success"] and "crushed" not in hover["reason"]
     assert not pressed["success"] and pressed["reason"].startswith("fruit 0 crushed")
     table = success_table(results)
     assert table == {"fruit": {"episodes": 2, "robot_success": 0, "human_success": 0}}
+    compliant = replay_episode(rt, bag, robot="inspire_xarm6")
+    assert "crushed" not in compliant["reason"], compliant["reason"]

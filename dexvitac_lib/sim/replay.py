@@ -1,23 +1,27 @@
 """Open-loop replay of retargeted human demonstrations on the simulated robot.
 
 Each retargeted episode (``retargeted.parquet`` from :mod:`dexvitac_lib.retarget.stage`)
-is played back on :class:`~dexvitac_lib.sim.robot.RobotPlatform` in the *same* scene the
-human demonstrated in: the task is rebuilt from the episode's ``sim_episode.json``
-(task, seed, operator), so it draws the same hidden parameters and object poses (checked
-against the sidecar's ``hidden``). The robot starts at the first frame's arm joints and
-hand actuators; then at 1 kHz its joint targets follow the retargeted trajectory
-(linear interpolation between the ~60 Hz anchors, no feedback: open loop), the task's
-``on_step`` accumulates its statistics and ``outcome()`` judges the episode from the
-physical state alone. Success per task measures what the embodiment gap costs before
-any learning.
+is played back through :class:`~dexvitac_lib.sim.env.RobotEnv` (the one place that builds
+robot scenes) in the *same* scene the human demonstrated in: the env rebuilds the task
+from the episode's ``sim_episode.json`` (task, seed, operator), so it draws the same
+hidden parameters and object poses (checked against the sidecar's ``hidden``). After the
+env's tactile tare the robot starts at the first anchor's arm joints and hand actuators;
+then each anchor (~60 Hz) is one env step (joint targets interpolated at 1 kHz, no
+feedback from the task: open loop), the task's ``on_step`` accumulates its statistics
+and ``outcome()`` judges the episode from the physical state alone. Success per task
+measures what the embodiment gap costs before any learning.
 
-Time: replay time 0 is the first anchor; the anchors' spacing (host stamps, ns) gives
-the playback times. The human episode started ~one tactile frame (17 ms) before it.
+Two action layouts (``layout``): ``"position"`` (the paper's: pose + hand actuators) and
+``"force_target"`` (plus the human's per-pad force from the denoised tactile, held by the
+robot's force loop and admittance on contact). ``controllers`` switches the robot's
+low-level mechanisms (force-limited hand servo, arm admittance) for the ablation.
+
+Time: replay time 0 is the first anchor; the human episode started ~one tactile frame
+(17 ms) before it.
 """
 from __future__ import annotations
 
 import json
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -28,7 +32,6 @@ import pandas as pd
 from ..errors import ConfigError, RecordingError
 from ..parallel import map_episodes
 from . import world
-from .robot import RobotPlatform
 
 SIDECAR_FILE = "sim_episode.json"
 RETARGETED_FILE = "retargeted.parquet"
@@ -107,10 +110,29 @@ def _trajectory(df: pd.DataFrame, prefix: str, f: Path) -> np.ndarray:
     return df[cols].to_numpy(float)
 
 
+def human_force_targets(denoised: str | Path, n: int) -> np.ndarray:
+    """(n, 5) N: the human's per-pad normal force (the denoised taxels' sum per pad) of an
+    episode's ``denoised.npz`` (the dir or the file), one row per retargeted anchor."""
+    from ..denoise import DENOISED_FILE, read_denoised
+
+    d = Path(denoised)
+    d = d.parent if d.name == DENOISED_FILE else d
+    force = np.asarray(read_denoised(d)["force"], np.float64).sum(axis=(2, 3))
+    if len(force) != n:
+        raise RecordingError(d / DENOISED_FILE, f"{len(force)} denoised frames for {n} retargeted anchors")
+    return force
+
+
 def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | None = None,
                    duration_s: float | None = None, hand_override: np.ndarray | None = None,
-                   camera=None) -> dict[str, Any]:
-    """Replay one retargeted episode open loop in its recorded scene.
+                   camera=None, layout: str = "position", denoised: str | Path | None = None,
+                   controllers: dict[str, Any] | None = None, trace: bool = False) -> dict[str, Any]:
+    """Replay one retargeted episode open loop in its recorded scene, through
+    :class:`~.env.RobotEnv` (the episode's ``sim_episode.json`` rebuilds the scene).
+
+    Each retargeted anchor is one env step: its ``arm_j*`` joints and ``hand_*`` actuators
+    (:meth:`~.env.RobotEnv.step_joints`), and with ``layout="force_target"`` the human's
+    per-pad force (:func:`human_force_targets`) as the force target.
 
     Args:
         retargeted: the episode's retarget dir (``retargeted.parquet`` inside) or the file.
@@ -119,11 +141,19 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
         duration_s: stop after this long (default: the whole trajectory).
         hand_override: (n_actuators,) rad, hold the hand at this instead of replaying it
             (a control experiment: e.g. an open hand cannot succeed at a grasping task).
-        camera: FisheyeIntrinsics to render the wrist camera each frame (slow), or None.
+        camera: (width, height) px to render the wrist camera each step (slow), or None.
+        layout: "position" or "force_target" (needs ``denoised``).
+        denoised: the episode's denoise dir (``denoised.npz``), for the force targets.
+        controllers: EnvConfig fields ``hand_servo`` / ``admittance`` (None = stiff; left
+            out = the EnvConfig defaults) - the ablation's switches.
+        trace: also return ``trace``: {"t_s", "robot_pad_n" (T,5), "human_pad_n" (T,5)}.
     Returns:
-        {"episode_id", "task", "robot", "success", "reason", "human_success",
-        "duration_s", "steps", "track_err_deg" (mean |arm joint - target|), "wall_s"}.
+        {"episode_id", "task", "robot", "layout", "success", "reason", "human_success",
+        "duration_s", "steps" (physics steps), "track_err_deg" (mean |arm joint - target|),
+        "peak_pad_n" (5,), "wall_s"[, "trace"]}.
     """
+    from .env import EnvConfig, RobotEnv
+
     wall0 = time.perf_counter()
     df, f = _read_retargeted(retargeted)
     meta = load_sim_episode(bag_dir)
@@ -136,61 +166,66 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
         raise RecordingError(f, f"only {len(df)} retargeted frames; need at least 2")
     t = (df["t_anchor_ns"].to_numpy(np.int64) - int(df["t_anchor_ns"].iloc[0])) / _NS
     arm, hand = _trajectory(df, "arm_j", f), _trajectory(df, "hand_", f)
-    end_s = float(t[-1]) if duration_s is None else min(float(duration_s), float(t[-1]))
-
-    task = episode_task(meta, Path(bag_dir) / SIDECAR_FILE)
-    from ..retarget.handmodel import MIN_SOLVER_ITERATIONS
-
-    client = world.connect(solver_iterations=MIN_SOLVER_ITERATIONS)
+    if hand_override is not None:
+        hand = np.broadcast_to(np.asarray(hand_override, float), hand.shape)
+    human = None
+    if layout == "force_target" or trace:
+        if denoised is None:
+            if layout == "force_target":
+                raise ConfigError(f"{f}: the force_target layout needs the episode's denoised tactile (denoised=)")
+        else:
+            human = human_force_targets(denoised, len(df))
+    n_rows = len(t) if duration_s is None else int(np.searchsorted(t, float(duration_s), side="right"))
+    cfg = EnvConfig.from_episode(bag_dir, robot=robot, layout=layout,
+                                 camera_size=None if camera is None else tuple(camera), **(controllers or {}))
+    env = RobotEnv(cfg)
     try:
-        task.build(client, None)
-        with tempfile.TemporaryDirectory(prefix="dexvitac_robot_") as urdf_dir:
-            plat = RobotPlatform(client, robot, urdf_dir, no_collision_with=(task.table,), camera=camera)
-            if arm.shape[1] != len(plat.joints) or hand.shape[1] != len(plat.spec.actuators):
-                raise RecordingError(f, f"trajectory has {arm.shape[1]} arm / {hand.shape[1]} hand columns; "
-                                        f"robot {robot} has {len(plat.joints)} / {len(plat.spec.actuators)}")
-            if hand_override is not None:
-                hand = np.broadcast_to(np.asarray(hand_override, float), hand.shape)
-            if hasattr(task, "set_gripper"):  # grasp models hold objects against the robot hand
-                task.set_gripper(plat.hand.body)
-            plat.reset(arm[0], hand[0])
-            dt = world.timestep(client)
-            n = int(round(end_s / dt))
-            err = 0.0
-            for k in range(1, n + 1):
-                ts = k * dt
-                q = np.array([np.interp(ts, t, arm[:, j]) for j in range(arm.shape[1])])
-                a = np.array([np.interp(ts, t, hand[:, j]) for j in range(hand.shape[1])])
-                plat.act_joints(q, a)
-                plat.step()
-                task.on_step(client, ts)
-                err += float(np.abs(plat.arm_angles() - q).mean())
-                if camera is not None and k % 17 == 0:
-                    plat.observe()
-            success, reason = task.outcome()
-            plat.close()
+        _, info0 = env.reset(options={"q_arm": arm[0], "hand": hand[0]})
+        if arm.shape[1] != env._n_arm or hand.shape[1] != len(env.actuators):
+            raise RecordingError(f, f"trajectory has {arm.shape[1]} arm / {hand.shape[1]} hand columns; "
+                                    f"robot {robot} has {env._n_arm} / {len(env.actuators)}")
+        err, peak, rec_t, rec_r = 0.0, np.zeros(5), [], []
+        for k in range(1, max(n_rows, 2)):
+            force = human[k] if layout == "force_target" else None
+            _, _, _, _, inf = env.step_joints(arm[k], hand[k], force)
+            err += float(np.abs(env.platform.arm_angles() - arm[k]).mean())
+            peak = np.maximum(peak, inf["pad_force_n"])
+            if trace:
+                rec_t.append(inf["t_s"])
+                rec_r.append(inf["pad_force_n"])
+        success, reason = env.task.outcome()
+        steps = int(round(env.t_s / env._dt))
     finally:
-        world.disconnect(client)
-    return {"episode_id": info.get("episode_id", f.parent.name), "task": meta["task"], "robot": robot,
-            "success": bool(success), "reason": str(reason), "human_success": bool(meta.get("success", False)),
-            "duration_s": round(n * dt, 3), "steps": n, "track_err_deg": round(float(np.degrees(err / max(n, 1))), 3),
-            "hand_override": hand_override is not None, "wall_s": round(time.perf_counter() - wall0, 2)}
+        env.close()
+    n = max(n_rows - 1, 1)
+    out = {"episode_id": info.get("episode_id", f.parent.name), "task": meta["task"], "robot": robot,
+           "layout": layout, "success": bool(success), "reason": str(reason),
+           "human_success": bool(meta.get("success", False)), "duration_s": round(steps * 1e-3, 3), "steps": steps,
+           "track_err_deg": round(float(np.degrees(err / n)), 3), "peak_pad_n": np.round(peak, 3).tolist(),
+           "hand_override": hand_override is not None, "wall_s": round(time.perf_counter() - wall0, 2)}
+    if trace:
+        out["trace"] = {"t_s": np.asarray(rec_t), "robot_pad_n": np.asarray(rec_r),
+                        "human_pad_n": None if human is None else human[1:len(rec_t) + 1]}
+    return out
 
 
 def _replay_job(args: tuple) -> dict[str, Any]:
     """One episode (in this or a pool process); never raises, returns a status record."""
-    episode_id, task, rt_dir, bag_dir, robot, duration_s = args
+    episode_id, task, rt_dir, bag_dir, robot, duration_s, layout, den_dir, controllers = args
     if not (Path(rt_dir) / RETARGETED_FILE).exists():
         return {"episode_id": episode_id, "task": task, "status": "missing"}
     try:
-        return {"status": "replayed", **replay_episode(rt_dir, bag_dir, robot=robot, duration_s=duration_s)}
+        return {"status": "replayed", **replay_episode(rt_dir, bag_dir, robot=robot, duration_s=duration_s,
+                                                       layout=layout, denoised=den_dir, controllers=controllers)}
     except (RecordingError, ConfigError) as exc:  # reported, never dropped
         return {"episode_id": episode_id, "task": task, "status": "error", "reason": str(exc)}
 
 
 def replay_session(retarget_root: str | Path, session_dir: str | Path, *, robot: str | None = None,
                    out_dir: str | Path | None = None, duration_s: float | None = None,
-                   episodes: Sequence[str] | None = None, workers: int = 1, progress: bool = True) -> dict[str, Any]:
+                   episodes: Sequence[str] | None = None, workers: int = 1, progress: bool = True,
+                   layout: str = "position", denoised_root: str | Path | None = None,
+                   controllers: dict[str, Any] | None = None) -> dict[str, Any]:
     """Replay the retargeted episodes of a session; success per task.
 
     Args:
@@ -201,6 +236,9 @@ def replay_session(retarget_root: str | Path, session_dir: str | Path, *, robot:
         duration_s: cut every replay at this length (quick checks).
         episodes: episode ids to replay (default: all of the session).
         workers: episodes in parallel (processes; 1 = here).
+        layout, controllers: as :func:`replay_episode`.
+        denoised_root: ``<episode_id>/denoised.npz`` (default: ``denoised/`` beside
+            ``retarget_root``, the processed folder's layout), for the force targets.
     Returns:
         {"episodes": [per-episode results or errors], "per_task": {task: {"episodes",
         "robot_success", "human_success"}}, "robot"}.
@@ -210,9 +248,11 @@ def replay_session(retarget_root: str | Path, session_dir: str | Path, *, robot:
     sess = load_session(session_dir)
     root = Path(retarget_root)
     recs = [r for r in sess.episodes if episodes is None or r.episode_id in set(episodes)]
-    jobs = [(r.episode_id, r.task, root / r.episode_id, sess.episode_dir(r), robot, duration_s) for r in recs]
+    den = Path(denoised_root) if denoised_root is not None else root.parent / "denoised"
+    jobs = [(r.episode_id, r.task, root / r.episode_id, sess.episode_dir(r), robot, duration_s, layout,
+             den / r.episode_id if (den / r.episode_id).is_dir() else None, controllers) for r in recs]
     results: list[dict[str, Any]] = map_episodes(_replay_job, jobs, workers, "replay", progress)
-    report = {"robot": robot, "episodes": results, "per_task": success_table(results)}
+    report = {"robot": robot, "layout": layout, "episodes": results, "per_task": success_table(results)}
     out = Path(out_dir) if out_dir is not None else root
     out.mkdir(parents=True, exist_ok=True)
     (out / REPLAY_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")

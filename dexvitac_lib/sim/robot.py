@@ -145,10 +145,11 @@ class HandServoConfig:
 
 @dataclass(frozen=True)
 class AdmittanceConfig:
-    """Cartesian admittance of the arm on the hand's sensed contact force (the pads' sum).
+    """Cartesian admittance of the arm on the hand's sensed contact force (a wrist F/T model).
 
     ``M x'' + D x' + K x = F - F_ref``: ``x`` is an offset (world, m) added to the
-    commanded flange position, ``F`` the force the pads feel on the hand and ``F_ref`` the
+    commanded flange position, ``F`` the contact force on the hand (:meth:`RobotPlatform.contact_force`,
+    a wrist F/T model) and ``F_ref`` the
     force to hold (force-target actions; 0 otherwise), updated at ``rate_hz``.
 
     Attributes:
@@ -406,14 +407,13 @@ class RobotPlatform:
         return np.clip(np.rint(n / self.n_per_unit), 0, FORCE_SET_MAX).astype(np.int32)
 
     def contact_force(self) -> np.ndarray:
-        """(3,) N, world: the force the pads feel on the hand (sum over pads of the
-        normal force, pushing each pad inwards along its -z)."""
-        tot = self.touch()
+        """(3,) N, world: the wrist force/torque sensor's force - every contact's normal
+        force on the hand's links (pads or bare links; friction left out), as a 6-axis
+        sensor between flange and hand (xArm's optional F/T sensor) measures it."""
         out = np.zeros(3)
-        for i, f in enumerate(FINGERS):
-            if tot[i] > 0 and f in self.hand.pad_link:
-                R = np.array(p.getMatrixFromQuaternion(self.hand.pad_frame(f)[1].tolist())).reshape(3, 3)
-                out -= tot[i] * R[:, 2]
+        for c in p.getContactPoints(bodyA=self.hand.body, physicsClientId=self.client):
+            if c[9] > 0:
+                out += c[9] * np.asarray(c[7])  # normal on B, pointing from B to A (the hand)
         return out
 
     def pad_normals(self) -> np.ndarray:
@@ -471,19 +471,24 @@ class RobotPlatform:
         self.act_joints(np.asarray(q_arm, float) + self._arm_offset_q, hand)
         self.step()
 
-    def act(self, action: RobotAction) -> np.ndarray:
-        """Move towards an end-effector pose (arm base frame) and hand actuators: IK in a
-        kinematic shadow arm, warm-started from the current joints. Returns the joint
-        targets (dof,) rad."""
+    def solve_ik(self, ee_pos: np.ndarray, ee_quat: np.ndarray, q0: np.ndarray | None = None):
+        """Arm joints (dof,) rad for a flange pose in the arm base frame (pos (3,) m, quat
+        (4,) xyzw), solved in a kinematic shadow arm warm-started from ``q0`` (default: the
+        current joints). Returns the ``retarget.arm.ArmIKResult`` of that one target."""
         if self._ik is None:
             from ..retarget.arm import ArmIK
 
             self._ik_client = p.connect(p.DIRECT)
             self._ik = ArmIK(self._ik_client, self.robot.arm_urdf, self.robot.ee_link)
-        res = self._ik.solve(np.asarray(action.ee_pos, float)[None], np.asarray(action.ee_quat, float)[None],
-                             q0=self.arm_angles())
-        self.act_joints(res.q[0], action.hand)
-        return res.q[0]
+        return self._ik.solve(np.asarray(ee_pos, float)[None], np.asarray(ee_quat, float)[None],
+                              q0=self.arm_angles() if q0 is None else q0)
+
+    def act(self, action: RobotAction) -> np.ndarray:
+        """Move towards an end-effector pose (arm base frame) and hand actuators (IK, see
+        :meth:`solve_ik`). Returns the joint targets (dof,) rad."""
+        q = self.solve_ik(action.ee_pos, action.ee_quat).q[0]
+        self.act_joints(q, action.hand)
+        return q
 
     def close(self) -> None:
         """Release the IK shadow client (the world client is the caller's)."""
