@@ -54,3 +54,47 @@ def test_force_limit_holds_against_a_rigid_block(finger, tmp_path):
     assert reading == 400  # the drive sits at its threshold, as FORCE_ACT reports it
     stiff, _, _ = close_on_block(None, finger, tmp_path)  # the legacy servo: no limit
     assert stiff > (1 + MARGIN) * threshold, stiff
+
+
+BAND_N = (1.0, 9.0)
+"""The press must hold inside erasing's widest force band (its hidden band lies in
+[1.0-1.6, 7-9] N)."""
+
+
+def press_board(admittance, board_offset_m: float, tmp_path) -> tuple[float, float]:
+    """Lower the flange 5.5 cm in 0.8 s (to 2.5 cm below first contact with the nominal
+    board) onto a rigid board raised by ``board_offset_m``, hold 0.7 s; returns (mean
+    wrist force over the last 0.3 s, peak), N, both 20 ms low-passed."""
+    from dexvitac_lib.sim.env import START_EE
+
+    c = world.connect(solver_iterations=MIN_SOLVER_ITERATIONS)
+    try:
+        plat = RobotPlatform(c, "inspire_xarm6", tmp_path, hand_servo=HandServoConfig(), admittance=admittance)
+        pos, quat = (np.array(v) for v in START_EE["erasing"])
+        q = q0 = plat.solve_ik(pos, quat).q[0]
+        a = plat.kin.lower + 0.2 * (plat.kin.upper - plat.kin.lower)
+        plat.reset(q0, a)
+        boxes = [p.getAABB(plat.hand.body, link, physicsClientId=c) for link in range(-1, p.getNumJoints(plat.hand.body, physicsClientId=c))]
+        low = min(boxes, key=lambda b: b[0][2])
+        xy = (np.array(low[0][:2]) + np.array(low[1][:2])) / 2
+        top = low[0][2] - 0.03 + board_offset_m  # the nominal board 3 cm below the hand's lowest point
+        make_box(c, (0.04, 0.05, 0.01), [xy[0], xy[1], top - 0.01])
+        lp, force = LowPass(), []
+        for k in range(1500):
+            if k % 17 == 0:  # a 60 Hz pose command, as the policy's
+                q = plat.solve_ik(pos - [0.0, 0.0, 0.055 * min(1.0, k / 800)], quat, q0=q0).q[0]
+            plat.control_step(q, a)
+            force.append(lp(float(np.linalg.norm(plat.contact_force()))))
+        plat.close()
+    finally:
+        world.disconnect(c)
+    return float(np.mean(force[-300:])), float(np.max(force))
+
+
+def test_admittance_keeps_a_press_in_band_on_boards_of_different_heights(tmp_path):
+    held = {}
+    for offset in (-0.015, 0.0, 0.015):  # 10, 25 and 40 mm past first contact
+        held[offset], peak = press_board(AdmittanceConfig(), offset, tmp_path)
+        assert BAND_N[0] <= held[offset] <= BAND_N[1], (offset, held)
+    stiff, _ = press_board(None, 0.015, tmp_path)  # the stiff arm on the highest board
+    assert stiff > BAND_N[1], stiff

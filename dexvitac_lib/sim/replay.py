@@ -271,3 +271,67 @@ def success_table(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         row["robot_success"] += int(r["success"])
         row["human_success"] += int(r["human_success"])
     return dict(sorted(table.items()))
+
+
+def ablation_variants() -> dict[str, tuple[str, dict[str, Any]]]:
+    """The replay ablation: name -> (layout, controllers). ``stiff`` is the platform
+    before this work (stiff hand servo and arm); then each mechanism alone, both, and
+    both with force-target actions."""
+    from .robot import AdmittanceConfig, HandServoConfig
+
+    fl, adm = HandServoConfig(), AdmittanceConfig()
+    return {
+        "stiff": ("position", {"hand_servo": None, "admittance": None}),
+        "force_limit": ("position", {"hand_servo": fl, "admittance": None}),
+        "admittance": ("position", {"hand_servo": None, "admittance": adm}),
+        "force_limit+admittance": ("position", {"hand_servo": fl, "admittance": adm}),
+        "force_target": ("force_target", {"hand_servo": fl, "admittance": adm}),
+    }
+
+
+def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = None,
+                    episodes: Sequence[str] | None = None, successful_only: bool = True,
+                    duration_s: float | None = None, out_file: str | Path | None = None,
+                    progress: bool = True) -> dict[str, Any]:
+    """Replay a processed session's episodes under each ablation variant.
+
+    Args:
+        processed: the processed folder (``process.json``, ``retargeted/``, ``denoised/``).
+        variants: names of :func:`ablation_variants` (default all).
+        episodes: episode ids (default: every episode, or with ``successful_only`` the
+            human's successful demonstrations).
+        duration_s: cut each replay (quick checks).
+        out_file: write the results (JSON) there, rewritten after every episode.
+    Returns:
+        {"variants": {name: {"layout", "per_task", "episodes": [...]}}} with per_task as
+        :func:`success_table`.
+    """
+    from tqdm.auto import tqdm
+
+    from ..dataset_export import processed_layout
+    from ..session import load_session
+
+    layout = processed_layout(processed)
+    sess = load_session(layout.session_dir)
+    table = ablation_variants()
+    names = list(variants or table)
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        raise ConfigError(f"unknown ablation variants {unknown}; known: {list(table)}")
+    recs = [r for r in sess.episodes if (episodes is None or r.episode_id in set(episodes))
+            and (not successful_only or episodes is not None or r.outcome == "success")]
+    report: dict[str, Any] = {"session": str(layout.session_dir), "variants": {}}
+    bar = tqdm(total=len(names) * len(recs), desc="replay ablation", disable=not progress)
+    for name in names:
+        lay, ctrl = table[name]
+        rows = []
+        for r in recs:
+            res = _replay_job((r.episode_id, r.task, layout.retargeted / r.episode_id, sess.episode_dir(r), None,
+                               duration_s, lay, layout.denoised / r.episode_id, ctrl))
+            rows.append(res)
+            report["variants"][name] = {"layout": lay, "episodes": rows, "per_task": success_table(rows)}
+            if out_file is not None:
+                Path(out_file).write_text(json.dumps(report, indent=2, sort_keys=True, default=str) + "\n")
+            bar.update(1)
+    bar.close()
+    return report

@@ -156,8 +156,12 @@ class AdmittanceConfig:
         enabled: False = the stiff position-controlled arm.
         mass_kg, stiffness_n_per_m, damping_ratio: the virtual dynamics. xArm's impedance
             mode takes M in 0.02..1 kg and K in 0..2000 N/m (its user manual's
-            ``set_impedance_mbk`` limits); K = 300 N/m turns a 10 mm over-press into 3 N
-            instead of tens of newtons; M = 0.5 kg, critically damped (D = 2 sqrt(K M)).
+            ``set_impedance_mbk`` limits); K = 200 N/m turns a 10 mm over-press into 2 N
+            instead of tens of newtons, so a +-15 mm height error (the retargeting's
+            fingertip error is 10-15 mm) moves a press by +-3 N, inside erasing's 1-9 N band. M = 0.2 kg with damping ratio 2 (D = 2 zeta sqrt(K M)
+            = 25 N s/m): a 5 cm/s approach onto a rigid board then peaks at ~15 N (20 ms
+            low-passed), against ~35 N with M = 0.5 kg critically damped (measured with
+            tests/test_sim_robot_control.py's press).
         tracking_stiffness_n_per_m: K while a force target is held (a weak spring keeps the
             offset from drifting; the force error does the work).
         rate_hz: 250 Hz, xArm's servo cycle (RealMan's force loop is 200-1000 Hz).
@@ -165,12 +169,12 @@ class AdmittanceConfig:
     """
 
     enabled: bool = True
-    mass_kg: float = 0.5
-    stiffness_n_per_m: float = 300.0
-    damping_ratio: float = 1.0
+    mass_kg: float = 0.2
+    stiffness_n_per_m: float = 200.0
+    damping_ratio: float = 2.0
     tracking_stiffness_n_per_m: float = 20.0
     rate_hz: float = 250.0
-    max_offset_m: float = 0.04
+    max_offset_m: float = 0.06
 
     def __post_init__(self) -> None:
         if not (0.02 <= self.mass_kg <= 1.0 and 0 <= self.stiffness_n_per_m <= 2000 and self.damping_ratio > 0):
