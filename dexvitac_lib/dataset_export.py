@@ -30,6 +30,9 @@ Features (per frame):
     observation.state           float32 (N_arm + 6,) rad: robot arm joints + hand actuators
     action                      float32 (13,): end-effector pose (x, y, z m; qx, qy, qz, qw, base
                                 frame) + 6 hand actuators (rad), the retargeted target at t
+    action.force_target         float32 (18,): ``action`` + a target normal force per pad (N,
+                                thumb..little): the human's denoised tactile summed per pad
+                                (the force-target layout of ``sim.env``; info.json lists both)
     timestamp (frame_index / fps, s), frame_index, episode_index, index, task_index.
 
 An anchor without a camera or glove match (``<NA>`` in aligned.parquet) takes the nearest
@@ -82,6 +85,10 @@ STAGE_DIRS = {"align": "aligned", "denoise": "denoised", "retarget": "retargeted
 RETARGETED_FILE = "retargeted.parquet"
 HAND_COLUMNS = ("hand_thumb_yaw", "hand_thumb_pitch", "hand_index", "hand_middle", "hand_ring", "hand_little")
 EE_COLUMNS = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
+FORCE_TARGET_KEY = "action.force_target"
+FORCE_TARGET_COLUMNS = ("force_thumb", "force_index", "force_middle", "force_ring", "force_little")
+ACTION_LAYOUTS = {"position": "action", "force_target": FORCE_TARGET_KEY}
+"""The two action layouts: layout name -> feature (meta/info.json ``dexvitac_action_layouts``)."""
 STATS_KEYS = ("min", "max", "mean", "std", "count")
 
 
@@ -200,13 +207,17 @@ class EpisodeFrames:
     filled: dict[str, int] = field(default_factory=dict)
     state_names: list[str] = field(default_factory=list)
     outcome: str | None = None
+    force_target: np.ndarray | None = None  # (N, 18) float32: action + per-pad target force, N
 
     def __len__(self) -> int:
         return int(self.tactile.shape[0])
 
     def features(self) -> dict[str, np.ndarray]:
-        return {"observation.tactile": self.tactile, "observation.glove": self.glove,
-                "observation.state": self.state, "action": self.action}
+        out = {"observation.tactile": self.tactile, "observation.glove": self.glove,
+               "observation.state": self.state, "action": self.action}
+        if self.force_target is not None:
+            out[FORCE_TARGET_KEY] = self.force_target
+        return out
 
 
 def _fill_index(col: pd.Series, path: Path, stream: str) -> tuple[np.ndarray, int]:
@@ -260,6 +271,7 @@ def load_episode_frames(layout: ProcessedLayout, episode_id: str, task: str, bag
     jpeg = ep["camera"].fields["jpeg"][cam_idx]
     glove = stretch_spread(np.asarray(ep["glove"].fields["ergonomics"], np.float32)[glove_idx]).astype(np.float32)
     frames = EpisodeFrames(episode_id, task, tactile, glove, state, action, jpeg, filled, [*arm_cols, *HAND_COLUMNS])
+    frames.force_target = np.concatenate([action, tactile.sum(axis=(2, 3))], axis=1).astype(np.float32)
     check_finite(frames)
     return frames
 
@@ -387,6 +399,8 @@ def build_features(state_names: list[str], image_hw: tuple[int, int], video: Vid
         "observation.glove": _feature("float32", (len(STRETCH_SPREAD),), list(STRETCH_SPREAD)),
         "observation.state": _feature("float32", (len(state_names),), list(state_names)),
         "action": _feature("float32", (len(EE_COLUMNS) + len(HAND_COLUMNS),), [*EE_COLUMNS, *HAND_COLUMNS]),
+        FORCE_TARGET_KEY: _feature("float32", (len(EE_COLUMNS) + len(HAND_COLUMNS) + len(FORCE_TARGET_COLUMNS),),
+                                   [*EE_COLUMNS, *HAND_COLUMNS, *FORCE_TARGET_COLUMNS]),
         "timestamp": _feature("float32", (1,), None),
         "frame_index": _feature("int64", (1,), None),
         "episode_index": _feature("int64", (1,), None),
@@ -442,6 +456,7 @@ def _episode_tables(frames: EpisodeFrames, e: int, start: int, task_index: int,
         "observation.glove": _nested(frames.glove),
         "observation.state": _nested(frames.state),
         "action": _nested(frames.action),
+        **({FORCE_TARGET_KEY: _nested(frames.force_target)} if frames.force_target is not None else {}),
         "timestamp": pa.array((frame_index / FPS).astype(np.float32)),
         "frame_index": pa.array(frame_index),
         "episode_index": pa.array(np.full(n, e, np.int64)),
@@ -592,6 +607,8 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
             "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB, "fps": FPS,
             "splits": {"train": f"0:{len(episodes_rows)}"},
             "data_path": DATA_PATH, "video_path": VIDEO_PATH, "features": features,
+            # extra key (LeRobot ignores it): which feature carries which action layout
+            "dexvitac_action_layouts": ACTION_LAYOUTS,
         }
         (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
     except BaseException:

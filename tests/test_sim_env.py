@@ -44,8 +44,8 @@ def test_observations_and_actions_match_the_dataset_features():
     finally:
         env.close()
     ft = RobotEnv(EnvConfig(task="fruit", layout="force_target", camera_size=None))
-    assert ft.action_space.shape == (18,) and ft.action_names[-5:] == (
-        "force_thumb", "force_index", "force_middle", "force_ring", "force_little")
+    assert list(ft.action_space.shape) == feats["action.force_target"]["shape"]
+    assert list(ft.action_names) == feats["action.force_target"]["names"]
     assert "observation.images.fisheye" not in ft.observation_space.spaces
     ft.close()
     with pytest.raises(ConfigError, match="layout"):

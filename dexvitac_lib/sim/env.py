@@ -42,9 +42,10 @@ key                            shape        dtype    content
 Action layouts (``Box`` float32; names :data:`ACTION_NAMES`):
 
 * ``"position"`` (13,): flange position x, y, z (m) and quaternion qx, qy, qz, qw in the
-  arm base frame, then the 6 hand actuators (rad) - the dataset's ``action``.
+  arm base frame, then the 6 hand actuators (rad) - the dataset's ``action`` feature.
 * ``"force_target"`` (18,): the same 13, then a target normal force per pad (N, thumb,
-  index, middle, ring, little; 0 = none) - the dataset's ``action.force_target``: on a
+  index, middle, ring, little; 0 = none) - the dataset's ``action.force_target`` feature
+  (``dataset_export.ACTION_LAYOUTS``, listed in meta/info.json): on a
   pad in contact the hand's force loop holds it, and the arm's admittance holds their sum
   along the pads' normals.
 
@@ -67,15 +68,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ..dataset_export import ACTION_LAYOUTS, EE_COLUMNS, FORCE_TARGET_COLUMNS, HAND_COLUMNS
 from ..denoise import DenoiseConfig, StreamingDenoiser
 from ..errors import ConfigError, RecordingError
 from ..streams import FINGERS, TACTILE_SHAPE, FisheyeIntrinsics
 from . import world
 from .robot import AdmittanceConfig, HandServoConfig, RobotPlatform
 
-LAYOUTS = ("position", "force_target")
-EE_NAMES = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
-FORCE_TARGET_NAMES = tuple(f"force_{f}" for f in FINGERS)
+LAYOUTS = tuple(ACTION_LAYOUTS)
+EE_NAMES, FORCE_TARGET_NAMES = EE_COLUMNS, FORCE_TARGET_COLUMNS
 IMAGE_KEY, TACTILE_KEY, STATE_KEY = "observation.images.fisheye", "observation.tactile", "observation.state"
 SIDECAR_FILE = "sim_episode.json"
 JPEG_QUALITY = 90  # the rig's
@@ -96,8 +97,6 @@ START_EE: dict[str, tuple[tuple[float, float, float], tuple[float, float, float,
 def hand_names(actuators: tuple[str, ...]) -> tuple[str, ...]:
     """Dataset column names of the hand actuators (``dataset_export.HAND_COLUMNS`` for a
     6-actuator Inspire hand, else ``hand_<actuator>``)."""
-    from ..dataset_export import HAND_COLUMNS
-
     return tuple(HAND_COLUMNS) if len(actuators) == len(HAND_COLUMNS) else tuple(f"hand_{a}" for a in actuators)
 
 
