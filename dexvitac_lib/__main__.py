@@ -240,6 +240,29 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
     return run
 
 
+@subcommand
+def _replay(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("replay", help="open-loop replay of a processed session on the robot: success per task, "
+                                      "action layout and low-level mechanism (an ablation)")
+    p.add_argument("processed", type=Path, help="processed folder (process.json, retargeted/, denoised/)")
+    p.add_argument("--variants", nargs="+", default=None,
+                   help="stiff force_limit admittance force_limit+admittance force_target (default: all)")
+    p.add_argument("--episodes", nargs="+", default=None, help="episode ids (default: the human's successes)")
+    p.add_argument("--out", type=Path, default=None, help="results JSON (rewritten after every episode)")
+    p.add_argument("--traces", nargs="+", default=(), help="episode ids whose pad-force traces go into --out")
+
+    def run(args: argparse.Namespace) -> int:
+        from .sim.replay import ablation_table, replay_ablation
+
+        rep = replay_ablation(args.processed, variants=args.variants, episodes=args.episodes, out_file=args.out,
+                              traces=args.traces)
+        print(ablation_table(rep).to_string(index=False))
+        return 0
+
+    p.set_defaults(run=run)
+    return run
+
+
 def _sim_collect():
     """``sim.collect.collect_session`` if the simulated rig is installed, else None."""
     try:

@@ -157,3 +157,51 @@ def episode_hands(aligned, bag_dir, retargeted: pd.DataFrame, robot: str, n_fram
     hand = retargeted[list(hand_columns(robot))].to_numpy()
     return hands_side_by_side(human.q[idx], hand[idx], spec, human_params, targets[idx],
                               [f"t = {t[i]:.1f} s" for i in idx])
+
+
+def replay_success(table: pd.DataFrame):
+    """Bars of open-loop replay success per task: one bar per ablation variant (robot)
+    beside the human's own success, from ``sim.replay.ablation_table``."""
+    plt = _plt()
+    tasks = sorted(table["task"].unique())
+    variants = list(dict.fromkeys(table["variant"]))
+    fig, ax = plt.subplots(figsize=(8.5, 3.2))
+    width = 0.8 / (len(variants) + 1)
+    for i, v in enumerate(["human", *variants]):
+        rows = table[table["variant"] == (variants[0] if v == "human" else v)].set_index("task")
+        col = "human_success" if v == "human" else "robot_success"
+        frac = [rows.loc[t, col] / rows.loc[t, "episodes"] if t in rows.index else np.nan for t in tasks]
+        ax.bar(np.arange(len(tasks)) + (i - len(variants) / 2) * width, frac, width,
+               label=v, color="0.3" if v == "human" else None)
+    ax.set_xticks(np.arange(len(tasks)), tasks)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.legend(fontsize=7, ncol=3, loc="upper right")
+    ax.set_title("open-loop replay of the human's demonstrations on inspire_xarm6")
+    fig.tight_layout()
+    return fig
+
+
+def replay_force_traces(results: Mapping[str, Mapping]):
+    """Human vs robot pad forces over time, one panel per replay (label -> a replay
+    result with a ``trace``: thumb..little pad forces in N and the robot's wrist force)."""
+    from dexvitac_lib.streams import FINGERS
+
+    plt = _plt()
+    fig, axes = plt.subplots(len(results), 1, figsize=(8.5, 2.4 * len(results)), sharex=True, squeeze=False)
+    for ax, (label, res) in zip(axes[:, 0], results.items()):
+        tr = res["trace"]
+        t = np.asarray(tr["t_s"])
+        human = np.asarray(tr["human_pad_n"]) if tr.get("human_pad_n") is not None else None
+        robot = np.asarray(tr["robot_pad_n"])
+        for i, f in enumerate(FINGERS):
+            line, = ax.plot(t, robot[:, i], lw=1.2, label=f"robot {f}")
+            if human is not None:
+                ax.plot(t, human[:, i], lw=1.0, ls="--", color=line.get_color(), label=f"human {f}")
+        ax.plot(t, np.asarray(tr["robot_wrist_n"]), color="k", lw=0.8, alpha=0.6, label="robot wrist F/T")
+        ax.set_ylabel("N")
+        ax.set_title(f"{label}: {'success' if res['success'] else 'failure'} - {res['reason']}", fontsize=8)
+    axes[0, 0].legend(fontsize=6, ncol=6, loc="upper right")
+    axes[-1, 0].set_xlabel("replay time (s)")
+    fig.tight_layout()
+    return fig

@@ -146,7 +146,8 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
         denoised: the episode's denoise dir (``denoised.npz``), for the force targets.
         controllers: EnvConfig fields ``hand_servo`` / ``admittance`` (None = stiff; left
             out = the EnvConfig defaults) - the ablation's switches.
-        trace: also return ``trace``: {"t_s", "robot_pad_n" (T,5), "human_pad_n" (T,5)}.
+        trace: also return ``trace``: {"t_s" (T,), "robot_pad_n" (T,5), "robot_wrist_n" (T,) the
+            wrist F/T force magnitude (every contact on the hand), "human_pad_n" (T,5)}, N.
     Returns:
         {"episode_id", "task", "robot", "layout", "success", "reason", "human_success",
         "duration_s", "steps" (physics steps), "track_err_deg" (mean |arm joint - target|),
@@ -184,7 +185,7 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
         if arm.shape[1] != env._n_arm or hand.shape[1] != len(env.actuators):
             raise RecordingError(f, f"trajectory has {arm.shape[1]} arm / {hand.shape[1]} hand columns; "
                                     f"robot {robot} has {env._n_arm} / {len(env.actuators)}")
-        err, peak, rec_t, rec_r = 0.0, np.zeros(5), [], []
+        err, peak, rec_t, rec_r, rec_w = 0.0, np.zeros(5), [], [], []
         for k in range(1, max(n_rows, 2)):
             force = human[k] if layout == "force_target" else None
             _, _, _, _, inf = env.step_joints(arm[k], hand[k], force)
@@ -193,6 +194,7 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
             if trace:
                 rec_t.append(inf["t_s"])
                 rec_r.append(inf["pad_force_n"])
+                rec_w.append(float(np.linalg.norm(env.platform.contact_force())))
         success, reason = env.task.outcome()
         steps = int(round(env.t_s / env._dt))
     finally:
@@ -204,19 +206,22 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
            "track_err_deg": round(float(np.degrees(err / n)), 3), "peak_pad_n": np.round(peak, 3).tolist(),
            "hand_override": hand_override is not None, "wall_s": round(time.perf_counter() - wall0, 2)}
     if trace:
-        out["trace"] = {"t_s": np.asarray(rec_t), "robot_pad_n": np.asarray(rec_r),
+        out["trace"] = {"t_s": np.asarray(rec_t), "robot_pad_n": np.asarray(rec_r), "robot_wrist_n": np.asarray(rec_w),
                         "human_pad_n": None if human is None else human[1:len(rec_t) + 1]}
     return out
 
 
 def _replay_job(args: tuple) -> dict[str, Any]:
     """One episode (in this or a pool process); never raises, returns a status record."""
-    episode_id, task, rt_dir, bag_dir, robot, duration_s, layout, den_dir, controllers = args
+    episode_id, task, rt_dir, bag_dir, robot, duration_s, layout, den_dir, controllers, *trace = args
     if not (Path(rt_dir) / RETARGETED_FILE).exists():
         return {"episode_id": episode_id, "task": task, "status": "missing"}
     try:
-        return {"status": "replayed", **replay_episode(rt_dir, bag_dir, robot=robot, duration_s=duration_s,
-                                                       layout=layout, denoised=den_dir, controllers=controllers)}
+        res = replay_episode(rt_dir, bag_dir, robot=robot, duration_s=duration_s, layout=layout,
+                             denoised=den_dir, controllers=controllers, trace=bool(trace and trace[0]))
+        if "trace" in res:  # 10 Hz lists, small enough for a JSON report
+            res["trace"] = {k: None if v is None else np.round(v[::6], 3).tolist() for k, v in res["trace"].items()}
+        return {"status": "replayed", **res}
     except (RecordingError, ConfigError) as exc:  # reported, never dropped
         return {"episode_id": episode_id, "task": task, "status": "error", "reason": str(exc)}
 
@@ -292,7 +297,7 @@ def ablation_variants() -> dict[str, tuple[str, dict[str, Any]]]:
 def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = None,
                     episodes: Sequence[str] | None = None, successful_only: bool = True,
                     duration_s: float | None = None, out_file: str | Path | None = None,
-                    progress: bool = True) -> dict[str, Any]:
+                    traces: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
     """Replay a processed session's episodes under each ablation variant.
 
     Args:
@@ -302,6 +307,7 @@ def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = N
             human's successful demonstrations).
         duration_s: cut each replay (quick checks).
         out_file: write the results (JSON) there, rewritten after every episode.
+        traces: episode ids whose force traces (:func:`replay_episode`'s, at 10 Hz) are kept.
     Returns:
         {"variants": {name: {"layout", "per_task", "episodes": [...]}}} with per_task as
         :func:`success_table`.
@@ -327,7 +333,7 @@ def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = N
         rows = []
         for r in recs:
             res = _replay_job((r.episode_id, r.task, layout.retargeted / r.episode_id, sess.episode_dir(r), None,
-                               duration_s, lay, layout.denoised / r.episode_id, ctrl))
+                               duration_s, lay, layout.denoised / r.episode_id, ctrl, r.episode_id in set(traces)))
             rows.append(res)
             report["variants"][name] = {"layout": lay, "episodes": rows, "per_task": success_table(rows)}
             if out_file is not None:
@@ -335,3 +341,13 @@ def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = N
             bar.update(1)
     bar.close()
     return report
+
+
+def ablation_table(report: dict[str, Any]) -> pd.DataFrame:
+    """One row per (variant, task) of a :func:`replay_ablation` report: layout, episodes,
+    robot and human successes."""
+    rows = []
+    for name, v in report["variants"].items():
+        for task, row in v["per_task"].items():
+            rows.append({"variant": name, "layout": v["layout"], "task": task, **row})
+    return pd.DataFrame(rows, columns=["variant", "layout", "task", "episodes", "robot_success", "human_success"])
