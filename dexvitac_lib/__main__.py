@@ -251,6 +251,57 @@ def _sim_collect():
     return collect_session
 
 
+@subcommand
+def _pretrain_vision(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("pretrain-vision", help="train the offline visual anchor fisheye_cnn (self-supervised) on an export")
+    p.add_argument("dataset", type=Path, help="a LeRobot v3.0 export")
+    p.add_argument("--out", type=Path, required=True, help="folder for fisheye_cnn.safetensors + .json")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+
+    def run(args: argparse.Namespace) -> int:
+        from .train.pretrain_vision import VisionPretrainConfig, pretrain_vision
+
+        kw = {"seed": args.seed} | ({"steps": args.steps} if args.steps else {})
+        r = pretrain_vision(args.dataset, args.out, VisionPretrainConfig(**kw))
+        print(f"fisheye_cnn -> {args.out}: loss {r['loss_first']:.3f} -> {r['loss_last_50']:.3f}, held-out pair top-1 "
+              f"{r['val_pair_top1']:.3f} (chance {r['val_pair_chance']:.4f}), {r['wall_s']:.0f} s")
+        return 0
+
+    p.set_defaults(run=run)
+    return run
+
+
+@subcommand
+def _pretrain(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("pretrain", help="stage 1: kinematics-grounded visuo-tactile pretraining of the touch encoder")
+    p.add_argument("dataset", type=Path, help="a LeRobot v3.0 export")
+    p.add_argument("--config", choices=("full", "b3", "no_kin", "no_temporal"), default="full")
+    p.add_argument("--out", type=Path, required=True, help="output folder (the encoder for ACT: OUT/best/)")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--visual", choices=("fisheye_cnn", "clip_vit_b16"), default=None)
+    p.add_argument("--visual-weights", type=Path, default=None, help="safetensors weights of the visual encoder")
+    p.add_argument("--visual-steps", type=int, default=None, help="fisheye_cnn self-supervised steps (no weights given)")
+    p.add_argument("--cache-dir", type=Path, default=None, help="visual feature cache folder (default DATASET/cache)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last")
+
+    def run(args: argparse.Namespace) -> int:
+        from .train.pretrain import PretrainConfig, pretrain, with_overrides
+
+        cfg = with_overrides(PretrainConfig.from_preset(args.config), steps=args.steps, seed=args.seed,
+                             visual=args.visual, visual_steps=args.visual_steps,
+                             visual_weights=str(args.visual_weights) if args.visual_weights else None)
+        r = pretrain(args.dataset, args.out, cfg, resume=args.resume, cache_dir=args.cache_dir)
+        print(json.dumps({k: r[k] for k in ("steps", "best_step", "best_val_loss", "final_train_loss", "steps_per_s",
+                                            "negatives")}, indent=1))
+        print(f"touch encoder for ACT: load_touch_encoder('{args.out / 'best'}')")
+        return 0
+
+    p.set_defaults(run=run)
+    return run
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m dexvitac_lib", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -1,0 +1,1 @@
+"""Evaluation: representation metrics of pretrained encoders (and policy rollouts)."""
