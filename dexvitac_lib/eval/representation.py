@@ -360,7 +360,7 @@ def evaluate_encoders(dataset: str | Path, runs: dict[str, str | Path], out: str
         res: dict[str, Any] = {}
         if name != "raw":
             z_v, z_x = embed(None, data, visual, val_rows, model=models[name])
-            tau = float(models[name].temperature())
+            tau = float(models[name].temperature().detach())
             res["tau"] = tau
             res["infonce"] = heldout_infonce(z_v, z_x, val_rows, ep[val_rows], tau, seed=seed)
             res["infonce_chance"] = math.log(min(8, len(val_eps)) * 16)
