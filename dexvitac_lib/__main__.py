@@ -240,6 +240,39 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
     return run
 
 
+@subcommand
+def _train(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("train", help="train the ACT policy (b1 / b2 / b3 / full) on an exported dataset (torchrun-ready)")
+    p.add_argument("dataset", type=Path, help="a LeRobot v3.0 export")
+    p.add_argument("--policy", choices=("b1", "b2", "b3", "full"), required=True, help="the variant (paper Table I)")
+    p.add_argument("--pretrained", type=Path, default=None, help="touch encoder folder (save_touch_encoder): b3, full")
+    p.add_argument("--out", type=Path, required=True, help="run folder (last/, best/, history.json)")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=8, help="global batch (split over torchrun processes)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-every", type=int, default=200, help="steps between validation + checkpoint")
+    p.add_argument("--size", choices=("default", "paper", "tiny"), default="default", help="model sizes preset")
+    p.add_argument("--chunk", type=int, default=None, help="chunk size H (default: the preset's)")
+    p.add_argument("--loss", choices=("mse", "l1"), default="mse")
+    p.add_argument("--freeze-touch", action="store_true", help="b3/full: keep the pretrained touch encoder frozen")
+    p.add_argument("--tactile-tokens", choices=("one", "fingers"), default="one")
+    p.add_argument("--action-keys", nargs="+", default=["action"], help="e.g. action action.force_target")
+    p.add_argument("--no-ensemble", action="store_true", help="plain chunk execution instead of temporal ensembling")
+    p.add_argument("--n-action-steps", type=int, default=1, help="with --no-ensemble: actions executed per chunk")
+    p.add_argument("--task", default=None, help="train on this task's episodes only (a per-task policy)")
+    p.add_argument("--visual-features", type=Path, default=None,
+                   help="precomputed (total_frames, D) features (safetensors 'features'); default: the frozen encoder")
+    p.add_argument("--resume", action="store_true", help="continue OUT/last (bit-exact)")
+
+    def run(args: argparse.Namespace) -> int:
+        from .train.train import run_cli
+
+        return run_cli(args)
+
+    p.set_defaults(run=run)
+    return run
+
+
 def _sim_collect():
     """``sim.collect.collect_session`` if the simulated rig is installed, else None."""
     try:
