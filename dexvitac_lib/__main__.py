@@ -143,11 +143,14 @@ def _export(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--format", choices=("lerobot",), default="lerobot", help="dataset format (LeRobotDataset v3.0)")
     p.add_argument("--out", type=Path, required=True, help="new dataset folder")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset (once the new one is complete)")
+    p.add_argument("--environment-state", action="store_true",
+                   help="add a flat observation.environment_state (tactile + hand state) for LeRobot's own policies")
 
     def run(args: argparse.Namespace) -> int:
         from .dataset_export import export_lerobot
 
-        info = export_lerobot(args.processed, args.out, overwrite=args.overwrite, progress=True)
+        info = export_lerobot(args.processed, args.out, overwrite=args.overwrite, progress=True,
+                              environment_state=args.environment_state)
         print(f"exported {info['total_episodes']} episodes, {info['total_frames']} frames "
               f"({info['codebase_version']}, {info['fps']} fps) -> {args.out}")
         return 0

@@ -31,6 +31,10 @@ Features (per frame):
     action                      float32 (13,): end-effector pose (x, y, z m; qx, qy, qz, qw, base
                                 frame) + 6 hand actuators (rad), the retargeted target at t
     timestamp (frame_index / fps, s), frame_index, episode_index, index, task_index.
+    observation.environment_state  float32 (5*8*16 + 6,), only with ``environment_state=True``:
+                                the denoised taxel forces (N, finger-row-col order) then the hand
+                                actuators (rad), flat - the one vector LeRobot's own policies
+                                (ACT, Diffusion) read besides the state and the images, so they see touch.
 
 An anchor without a camera or glove match (``<NA>`` in aligned.parquet) takes the nearest
 earlier matched message (the first matched one at the start of an episode); the counts
@@ -83,6 +87,7 @@ RETARGETED_FILE = "retargeted.parquet"
 HAND_COLUMNS = ("hand_thumb_yaw", "hand_thumb_pitch", "hand_index", "hand_middle", "hand_ring", "hand_little")
 EE_COLUMNS = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
 STATS_KEYS = ("min", "max", "mean", "std", "count")
+ENV_STATE_KEY = "observation.environment_state"
 
 
 @dataclass(frozen=True)
@@ -200,13 +205,23 @@ class EpisodeFrames:
     filled: dict[str, int] = field(default_factory=dict)
     state_names: list[str] = field(default_factory=list)
     outcome: str | None = None
+    environment_state: np.ndarray | None = None
+
+    def add_environment_state(self) -> None:
+        """Fill ``environment_state`` (N, 5*8*16 + 6): flat tactile (N) + hand actuators (rad)."""
+        hand = [self.state_names.index(c) for c in HAND_COLUMNS]
+        self.environment_state = np.concatenate([self.tactile.reshape(len(self), -1), self.state[:, hand]],
+                                                axis=1).astype(np.float32)
 
     def __len__(self) -> int:
         return int(self.tactile.shape[0])
 
     def features(self) -> dict[str, np.ndarray]:
-        return {"observation.tactile": self.tactile, "observation.glove": self.glove,
-                "observation.state": self.state, "action": self.action}
+        out = {"observation.tactile": self.tactile, "observation.glove": self.glove,
+               "observation.state": self.state, "action": self.action}
+        if self.environment_state is not None:
+            out[ENV_STATE_KEY] = self.environment_state
+        return out
 
 
 def _fill_index(col: pd.Series, path: Path, stream: str) -> tuple[np.ndarray, int]:
@@ -373,10 +388,17 @@ def _feature(dtype: str, shape: tuple[int, ...], names: Any) -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(shape), "names": names}
 
 
-def build_features(state_names: list[str], image_hw: tuple[int, int], video: VideoConfig) -> dict[str, Any]:
+def environment_state_names() -> list[str]:
+    """Names of ``observation.environment_state``: tactile_f<finger>_r<row>_c<col>, then the hand actuators."""
+    n, r, c = TACTILE_SHAPE
+    return [f"tactile_f{i}_r{j}_c{k}" for i in range(n) for j in range(r) for k in range(c)] + list(HAND_COLUMNS)
+
+
+def build_features(state_names: list[str], image_hw: tuple[int, int], video: VideoConfig,
+                   environment_state: bool = False) -> dict[str, Any]:
     """The info.json ``features`` dict of a DexViTac export."""
     h, w = image_hw
-    return {
+    features = {
         IMAGE_KEY: {
             "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
             "info": {"video.height": h, "video.width": w, "video.codec": video.codec_name,
@@ -393,6 +415,10 @@ def build_features(state_names: list[str], image_hw: tuple[int, int], video: Vid
         "index": _feature("int64", (1,), None),
         "task_index": _feature("int64", (1,), None),
     }
+    if environment_state:
+        names = environment_state_names()
+        features[ENV_STATE_KEY] = _feature("float32", (len(names),), names)
+    return features
 
 
 class _VideoWriter:
@@ -442,6 +468,7 @@ def _episode_tables(frames: EpisodeFrames, e: int, start: int, task_index: int,
         "observation.glove": _nested(frames.glove),
         "observation.state": _nested(frames.state),
         "action": _nested(frames.action),
+        **({ENV_STATE_KEY: _nested(frames.environment_state)} if frames.environment_state is not None else {}),
         "timestamp": pa.array((frame_index / FPS).astype(np.float32)),
         "frame_index": pa.array(frame_index),
         "episode_index": pa.array(np.full(n, e, np.int64)),
@@ -486,7 +513,7 @@ def check_target(target: Path, layout: ProcessedLayout) -> None:
 
 def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoConfig | None = None,
                    overwrite: bool = False, progress: bool = False, robot_type: str | None = None,
-                   exclude: dict[str, str] | None = None) -> dict[str, Any]:
+                   exclude: dict[str, str] | None = None, environment_state: bool = False) -> dict[str, Any]:
     """Write the passing episodes of a processed folder as a LeRobotDataset v3.0 in ``out_dir``.
 
     Args:
@@ -496,6 +523,8 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
         one is complete). progress: a tqdm bar over episodes. robot_type: for info.json
         (default: ``robot`` of process.json). exclude: passing episodes to leave out
         (episode id -> reason, e.g. a later stage failed on it; kept in meta/dexvitac.json).
+        environment_state: add the flat ``observation.environment_state`` (tactile + hand
+        state, with stats) for LeRobot's own policies.
     Returns:
         the info.json dict.
     Raises:
@@ -548,13 +577,15 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
                 raise RecordingError(layout.retargeted / frames.episode_id, f"state columns {frames.state_names} "
                                      f"differ from the first episode's {state_names}")
             task_index = tasks.setdefault(frames.task, len(tasks))
+            if environment_state:
+                frames.add_environment_state()
             img_stats = ImageStats()
             for k, data in enumerate(frames.jpeg):
                 rgb = bag.decode_jpeg(bytes(data))
                 if writer is None:
                     video_path = tmp / VIDEO_PATH.format(video_key=IMAGE_KEY, chunk_index=0, file_index=0)
                     writer = _VideoWriter(video_path, rgb.shape[:2], video)
-                    features = build_features(state_names, rgb.shape[:2], video)
+                    features = build_features(state_names, rgb.shape[:2], video, environment_state)
                 if rgb.shape[:2] != tuple(features[IMAGE_KEY]["shape"][:2]):
                     raise RecordingError(frames.episode_id, f"camera frame {k} is {rgb.shape[:2]}, the dataset's video is "
                                          f"{features[IMAGE_KEY]['shape'][:2]}", stream="camera")

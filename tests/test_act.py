@@ -191,6 +191,25 @@ def test_bad_inputs(dataset, tmp_path):
         train(ds, tmp_path / "e", feats, _cfg("full"), train_config=TrainConfig(steps=1), progress=False)
 
 
+def test_export_environment_state(dataset, tmp_path):
+    from dexvitac_lib.dataset_loader import read_frames, read_stats
+
+    ds, _ = dataset
+    proc = Path(ds).parent / "processed"
+    out = tmp_path / "env"
+    info = dx.export_lerobot(proc, out, environment_state=True)
+    feat = info["features"][dx.ENV_STATE_KEY]
+    assert feat["shape"] == [5 * 8 * 16 + 6] and feat["names"][-6:] == list(dx.HAND_COLUMNS)
+    frames = read_frames(out)
+    env = frames[dx.ENV_STATE_KEY]
+    n = len(env)
+    np.testing.assert_array_equal(env[:, :640], frames["observation.tactile"].reshape(n, -1))
+    np.testing.assert_array_equal(env[:, 640:], frames["observation.state"][:, 6:])
+    stats = read_stats(out)[dx.ENV_STATE_KEY]
+    np.testing.assert_allclose(stats["mean"], env.mean(0), rtol=1e-5, atol=1e-6)
+    assert dx.ENV_STATE_KEY not in json.loads((Path(ds) / "meta/info.json").read_text())["features"]  # optional
+
+
 def _tensors(folder):
     return load_file(str(Path(folder) / "policy.safetensors"))
 
@@ -232,16 +251,18 @@ def test_variants_and_frozen_encoder(dataset, tmp_path):
     assert not any(k.startswith("touch.") for k in _tensors(tmp_path / "b1/last"))
 
 
-OVERFIT_LOSS = 0.05      # normalised MSE per action element (1.0 = predicting the mean)
-OVERFIT_HAND_RAD = 0.05  # mean |error| of the hand actuators (their curves swing 0.1..0.9 rad)
-OVERFIT_POS_M = 0.005    # mean |error| of the end-effector position (curves swing +-0.05 m)
+# Bounds with a margin of 2-5x over what 150 steps reach (0.004, 0.013 rad, 0.5 mm on this fixture)
+OVERFIT_LOSS = 0.02      # normalised MSE per action element (1.0 = predicting the mean)
+OVERFIT_HAND_RAD = 0.03  # mean |error| of the hand actuators (their curves swing 0.1..0.9 rad)
+OVERFIT_POS_M = 0.002    # mean |error| of the end-effector position (curves swing +-0.05 m)
 
 
 def test_overfits_two_episodes(dataset, tmp_path):
     ds, feats = dataset
     cfg = _cfg("b2", lr=1e-3, chunk_size=10, dim_model=64, dim_feedforward=128)
-    tcfg = TrainConfig(steps=400, batch_size=16, val_fraction=0.0, eval_every=400)
+    tcfg = TrainConfig(steps=150, batch_size=16, val_fraction=0.0, eval_every=150)
     hist = train(ds, tmp_path / "fit", feats, cfg, train_config=tcfg, progress=False)
+    assert hist["train"][0]["recon"] > 10 * OVERFIT_LOSS  # the untrained policy is far from the bound
     recon = np.mean([h["recon"] for h in hist["train"][-20:]])
     assert recon < OVERFIT_LOSS, f"training loss {recon:.4f} not below {OVERFIT_LOSS}"
     policy = load_policy(tmp_path / "fit/last").eval()
