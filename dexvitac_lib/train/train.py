@@ -230,7 +230,7 @@ def touch_config_of(pretrained: str | Path):
     return TouchEncoderConfig.from_dict(config["touch_encoder"])
 
 
-def _optimizer(policy: ACTPolicy) -> torch.optim.Optimizer:
+def make_optimizer(policy: ACTPolicy) -> torch.optim.Optimizer:
     """AdamW; a pretrained, fine-tuned touch encoder learns at lr_touch (ACT's backbone rate)."""
     cfg = policy.cfg
     touch_ids = {id(p) for p in policy.touch.parameters()} if policy.touch is not None and cfg.needs_pretrained else set()
@@ -263,6 +263,17 @@ def validation_loss(policy: ACTPolicy, table: FrameTable, idx: np.ndarray, visua
 
 
 # =========================================================================== training
+def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Mapping[str, torch.Tensor],
+               grad_clip: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One optimisation step (``model``: the policy or its DDP wrapper); returns the loss and its parts."""
+    loss, parts = model(batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    opt.step()
+    return loss, parts
+
+
 def train(dataset: str | Path, out: str | Path, visual_features: torch.Tensor, policy_config: ACTConfig, *,
           train_config: TrainConfig | None = None, pretrained: str | Path | None = None, resume: bool = False,
           progress: bool = True, metadata: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -309,7 +320,7 @@ def train(dataset: str | Path, out: str | Path, visual_features: torch.Tensor, p
         raise ConfigError(f"{out} holds a run already: pass resume=True (--resume) to continue it, or choose another --out")
     if resume and (last / "policy.json").exists():
         policy = load_policy(last, expect=cfg)
-        opt = _optimizer(policy)
+        opt = make_optimizer(policy)
         meta = _load_train_state(last, opt)
         diff = config_diff(TrainConfig(**meta["train"]).resume_key(), tcfg.resume_key())
         if diff:
@@ -322,7 +333,7 @@ def train(dataset: str | Path, out: str | Path, visual_features: torch.Tensor, p
     else:
         policy = build_policy(cfg, pretrained, tcfg.seed)
         policy.normalizer.set_stats(*_stats_vectors(table))
-        opt = _optimizer(policy)
+        opt = make_optimizer(policy)
         start, best_val = 0, None
     policy.to(dist.device).train()
     model = policy
@@ -344,11 +355,7 @@ def train(dataset: str | Path, out: str | Path, visual_features: torch.Tensor, p
         batch["latent_noise"] = noise[sl]
         batch = {k: v.to(dist.device) for k, v in batch.items()}
         torch.manual_seed(tcfg.seed * 1_000_003 + step)  # dropout: a function of (seed, step)
-        loss, parts = model(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-        opt.step()
+        loss, parts = train_step(model, opt, batch, cfg.grad_clip)
         logged = torch.stack([loss.detach(), parts["recon"], parts["kl"]]).cpu()
         if dist.world > 1:
             import torch.distributed as tdist
@@ -380,6 +387,37 @@ def train(dataset: str | Path, out: str | Path, visual_features: torch.Tensor, p
 def _stats_vectors(table: FrameTable):
     norm = Normalizer.from_stats(table.stats, table.action_keys)
     return norm.state_mean, norm.state_std, norm.action_mean, norm.action_std
+
+
+# =========================================================================== evaluation on the dataset
+@torch.no_grad()
+def predict_chunks(policy: ACTPolicy, table: FrameTable, idx: np.ndarray, visual: torch.Tensor) -> dict[str, np.ndarray]:
+    """Predicted (latent 0) and demonstrated chunks of frames ``idx``, raw units:
+    {"pred", "true"} (N, H, A), "is_pad" (N, H)."""
+    b = table.batch(np.asarray(idx), policy.cfg.chunk_size, visual)
+    pred = policy.eval().predict_action_chunk(b)
+    return {"pred": pred.cpu().numpy(), "true": b["action"].numpy(), "is_pad": b["action_is_pad"].numpy()}
+
+
+@torch.no_grad()
+def open_loop_actions(policy: ACTPolicy, table: FrameTable, episode: int, visual: torch.Tensor,
+                      max_steps: int | None = None) -> np.ndarray:
+    """The actions (T, A) ``select_action`` executes along a recorded episode's observations
+    (after ``reset``; its first ``max_steps`` frames), in the policy's inference mode."""
+    policy.eval().reset()
+    a, b = table.bounds[episode]
+    b = b if max_steps is None else min(b, a + max_steps)
+    out = []
+    for t in range(a, b):
+        obs = {k: v[0] for k, v in table.batch(np.array([t]), 1, visual).items() if k.startswith("observation")}
+        obs["task_index"] = table.task_index[t]
+        out.append(policy.select_action(obs)[0].cpu().numpy())
+    return np.stack(out)
+
+
+def smoothness(actions: np.ndarray) -> np.ndarray:
+    """Mean |second difference| per action element, (T, A) -> (A,): lower is smoother."""
+    return np.abs(np.diff(actions, n=2, axis=0)).mean(0)
 
 
 # =========================================================================== CLI glue

@@ -11,8 +11,9 @@ Variants (the paper's Table I), all over the same model code:
 The visual encoder is frozen in every variant: the policy reads its cached features
 (``observation.images.fisheye.features``, (D,) per frame).
 
-The ``default`` sizes train on two CPU cores (about 2.5 M parameters; the cost is the
-decoder's H query tokens, so the CVAE encoder has one layer); :func:`paper_config`
+The ``default`` sizes train on two CPU cores (about 1.7 M parameters): a step's cost is the
+H decoder queries and the H action tokens of the CVAE encoder (d 128, one CVAE layer), while
+the observation encoder sees a handful of tokens, so its 4 layers are nearly free; :func:`paper_config`
 follows the original ACT (Zhao et al. 2023: d 512, 8 heads, FFN 3200, 4 encoder layers,
 7 decoder layers - all 7 used here - latent 32, KL weight 10, chunk 100).
 """
@@ -72,10 +73,10 @@ class ACTConfig:
     n_action_steps: int = 1
     temporal_ensemble_coeff: float | None = 0.01
 
-    dim_model: int = 192
-    n_heads: int = 6
-    dim_feedforward: int = 768
-    n_encoder_layers: int = 2
+    dim_model: int = 128
+    n_heads: int = 4
+    dim_feedforward: int = 512
+    n_encoder_layers: int = 4
     n_decoder_layers: int = 2
     n_vae_encoder_layers: int = 1
     dropout: float = 0.1

@@ -277,6 +277,14 @@ class TemporalEnsembler:
         return (w[:, None, None] * preds).sum(0) / w.sum()
 
 
+def with_inference(policy: ACTPolicy, temporal_ensemble_coeff: float | None, n_action_steps: int = 1) -> ACTPolicy:
+    """The same weights under another inference mode (ensembling coefficient / chunk execution)."""
+    other = ACTPolicy(policy.cfg.replace(temporal_ensemble_coeff=temporal_ensemble_coeff, n_action_steps=n_action_steps))
+    other.load_state_dict(policy.state_dict())
+    object.__setattr__(other, "_visual_encoder", policy._visual_encoder)
+    return other.to(policy.queries.device).eval()
+
+
 # =========================================================================== checkpoints
 def save_policy(policy: ACTPolicy, folder: str | Path, metadata: dict | None = None) -> Path:
     """``folder/policy.safetensors`` (weights + normalisation stats) + ``policy.json`` (config)."""
