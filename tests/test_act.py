@@ -257,6 +257,7 @@ OVERFIT_HAND_RAD = 0.03  # mean |error| of the hand actuators (their curves swin
 OVERFIT_POS_M = 0.002    # mean |error| of the end-effector position (curves swing +-0.05 m)
 
 
+@pytest.mark.slow
 def test_overfits_two_episodes(dataset, tmp_path):
     ds, feats = dataset
     cfg = _cfg("b2", lr=1e-3, chunk_size=10, dim_model=64, dim_feedforward=128)
@@ -281,6 +282,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_equal_one_process(dataset, tmp_path):
     ds, feats = dataset
     vis = tmp_path / "vis.safetensors"

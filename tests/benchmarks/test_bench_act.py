@@ -9,7 +9,8 @@ full) and the ``paper`` preset.
 Reference, quoted (LeRobot cannot be installed beside this project's torch in the time
 we had): LeRobot 0.4.4's ACT measured on this 2-core machine, same batch / chunk / image
 size: 52 M parameters, 0.99 s per training step, 26 ms per chunk. Goals: >= 10x faster
-training (<= 0.099 s/step), <= 5 ms per chunk.
+training (<= 0.099 s/step), <= 5 ms per chunk. Each step and each inference is timed alone;
+the median and the best (least disturbed by other jobs on a shared machine) are printed.
 """
 from __future__ import annotations
 
@@ -52,24 +53,28 @@ def _measure(name, cfg, table, visual, steps, pretrained_touch=False):
     for b in batches[:2]:  # warm-up
         train_step(policy, opt, b, cfg.grad_clip)
     rss0 = _rss_mb()
-    wall, cpu = time.perf_counter(), time.process_time()
+    walls, cpu = [], time.process_time()
     for b in batches[2:]:
+        t = time.perf_counter()
         train_step(policy, opt, b, cfg.grad_clip)
-    s_wall, s_cpu = (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
+        walls.append(time.perf_counter() - t)
+    s_med, s_min, s_cpu = float(np.median(walls)), min(walls), (time.process_time() - cpu) / steps
     policy.eval()
     obs = {k: v[:1] for k, v in batches[0].items()}
     for _ in range(3):
         policy.predict_action_chunk(obs)
-    n_inf = 20
-    wall = time.perf_counter()
-    for _ in range(n_inf):
+    inf = []
+    for _ in range(30):
+        t = time.perf_counter()
         policy.predict_action_chunk(obs)
-    ms = (time.perf_counter() - wall) / n_inf * 1e3
+        inf.append((time.perf_counter() - t) * 1e3)
+    ms_med, ms_min = float(np.median(inf)), min(inf)
     params = count_parameters(policy)
-    print(f"{name:>14}: {params / 1e6:6.2f} M params | train {s_wall:.3f} s/step wall ({s_cpu:.3f} s CPU) = "
-          f"{LEROBOT_S_PER_STEP / s_wall:5.1f}x LeRobot's {LEROBOT_S_PER_STEP} s | infer {ms:6.2f} ms/chunk "
-          f"(LeRobot {LEROBOT_MS_PER_CHUNK} ms) | peak RSS {_rss_mb():.0f} MB (+{_rss_mb() - rss0:.0f} MB while training)")
-    return s_wall, ms
+    print(f"{name:>13}: {params / 1e6:5.2f} M params | train s/step: median {s_med:.3f}, best {s_min:.3f}, CPU {s_cpu:.3f} "
+          f"(LeRobot {LEROBOT_S_PER_STEP}: {LEROBOT_S_PER_STEP / s_med:.1f}x / {LEROBOT_S_PER_STEP / s_min:.1f}x) | "
+          f"infer ms/chunk: median {ms_med:.2f}, best {ms_min:.2f} (LeRobot {LEROBOT_MS_PER_CHUNK}) | "
+          f"peak RSS {_rss_mb():.0f} MB (+{_rss_mb() - rss0:.0f} MB while training)")
+    return s_med, s_min, ms_med, ms_min
 
 
 def test_bench_act(tmp_path):
@@ -81,11 +86,13 @@ def test_bench_act(tmp_path):
     print(f"\nACT benchmark: batch {BATCH}, chunk {CHUNK}, {SIZE[0]}x{SIZE[1]} images as cached {VIS_DIM}-d features, "
           f"1 thread, load average {Path('/proc/loadavg').read_text().split()[0] if Path('/proc/loadavg').exists() else '?'}")
     results = {}
-    for name, base, steps in [("default b1", ACTConfig(variant="b1", chunk_size=CHUNK), 10),
-                              ("default full", ACTConfig(variant="full", chunk_size=CHUNK), 10),
+    for name, base, steps in [("default b1", ACTConfig(variant="b1", chunk_size=CHUNK), 15),
+                              ("default full", ACTConfig(variant="full", chunk_size=CHUNK), 15),
                               ("paper full", paper_config(variant="full", chunk_size=CHUNK), 2)]:
         cfg = config_for_dataset(table, base, VIS_DIM, 1)
         results[name] = _measure(name, cfg, table, visual, steps, pretrained_touch=cfg.needs_pretrained)
-    s, ms = results["default full"]
-    print(f"goals: training >= 10x faster than LeRobot ({'met' if s <= LEROBOT_S_PER_STEP / 10 else 'NOT met'}: "
-          f"{LEROBOT_S_PER_STEP / s:.1f}x); inference <= 5 ms ({'met' if ms <= 5 else 'NOT met'}: {ms:.2f} ms)")
+    s, s_min, ms, ms_min = results["default full"]
+    print(f"goals (default full, median): training >= 10x faster than LeRobot "
+          f"({'met' if s <= LEROBOT_S_PER_STEP / 10 else 'NOT met'}: {LEROBOT_S_PER_STEP / s:.1f}x, best step "
+          f"{LEROBOT_S_PER_STEP / s_min:.1f}x); inference <= 5 ms ({'met' if ms <= 5 else 'NOT met'}: {ms:.2f} ms, "
+          f"best {ms_min:.2f} ms). Timings on a machine shared by other jobs: see the load average above.")

@@ -3,7 +3,8 @@
 A conditional VAE over action chunks:
 
 - CVAE encoder (training only): a transformer over [CLS, state, a_t .. a_{t+H-1}] (padded
-  steps masked out) gives mu, log sigma^2 of a latent z (``latent_dim``); z = mu + sigma eps.
+  steps masked out; its last layer computed for CLS alone) gives mu, log sigma^2 of a latent z
+  (``latent_dim``); z = mu + sigma eps.
   At inference z = 0 (the prior's mean).
 - Transformer encoder over the observation tokens [z, z_v, z_x (one, or the five per-pad
   tokens as well), z_h, state (, task)]: z_v the frozen visual features (cached), z_x the
@@ -46,6 +47,28 @@ def _encoder(cfg: ACTConfig, n_layers: int) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, n_layers, norm=nn.LayerNorm(cfg.dim_model), enable_nested_tensor=False)
 
 
+class ClsReadout(nn.Module):
+    """The CVAE encoder's last layer, computed for the CLS token only (the only output the
+    latent is read from): a pre-norm transformer layer whose query is CLS and whose keys and
+    values are every (non-padded) token. Saves the feed-forward pass over the H action tokens."""
+
+    def __init__(self, cfg: ACTConfig) -> None:
+        super().__init__()
+        d = cfg.dim_model
+        self.norm1, self.norm2, self.norm_out = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.attn = nn.MultiheadAttention(d, cfg.n_heads, dropout=cfg.dropout, batch_first=True)
+        self.ff = nn.Sequential(nn.Linear(d, cfg.dim_feedforward), nn.GELU(), nn.Dropout(cfg.dropout),
+                                nn.Linear(cfg.dim_feedforward, d))
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, key_padding_mask: torch.Tensor) -> torch.Tensor:
+        """x (B, N, d), key_padding_mask (B, N) True = ignore -> CLS feature (B, d)."""
+        y = self.norm1(x)
+        h = x[:, :1] + self.drop(self.attn(y[:, :1], y, y, key_padding_mask=key_padding_mask, need_weights=False)[0])
+        h = h + self.drop(self.ff(self.norm2(h)))
+        return self.norm_out(h[:, 0])
+
+
 class ACTPolicy(nn.Module):
     """The CVAE ACT policy. ``touch_encoder``: a (pretrained) :class:`TouchEncoder` to use
     instead of a freshly initialised one (variants b3 / full)."""
@@ -60,7 +83,8 @@ class ACTPolicy(nn.Module):
             self.vae_state_in = nn.Linear(cfg.state_dim, d)
             self.vae_action_in = nn.Linear(cfg.action_dim, d)
             self.vae_pos = nn.Parameter(torch.randn(1, 2 + h, d) * 0.02)
-            self.vae_encoder = _encoder(cfg, cfg.n_vae_encoder_layers)
+            self.vae_encoder = _encoder(cfg, cfg.n_vae_encoder_layers - 1) if cfg.n_vae_encoder_layers > 1 else None
+            self.vae_readout = ClsReadout(cfg)
             self.vae_out = nn.Linear(d, 2 * cfg.latent_dim)
         self.latent_in = nn.Linear(cfg.latent_dim, d)
         self.visual_norm = nn.LayerNorm(cfg.visual_dim)
@@ -151,7 +175,9 @@ class ACTPolicy(nn.Module):
         x = torch.cat([self.vae_cls.expand(b, -1, -1), self.vae_state_in(state_n)[:, None],
                        self.vae_action_in(action_n)], dim=1) + self.vae_pos
         mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=x.device), is_pad], dim=1)
-        out = self.vae_out(self.vae_encoder(x, src_key_padding_mask=mask)[:, 0])
+        if self.vae_encoder is not None:
+            x = self.vae_encoder(x, src_key_padding_mask=mask)
+        out = self.vae_out(self.vae_readout(x, mask))
         mu, logvar = out.chunk(2, dim=-1)
         return mu, logvar
 
