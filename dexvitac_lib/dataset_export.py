@@ -36,6 +36,10 @@ Features (per frame):
                                 (N, thumb..little): the human's denoised tactile summed per pad
                                 (the force-target layout of ``sim.env``; info.json lists both)
     timestamp (frame_index / fps, s), frame_index, episode_index, index, task_index.
+    observation.environment_state  float32 (5*8*16 + 6,), only with ``environment_state=True``:
+                                the denoised taxel forces (N, finger-row-col order) then the hand
+                                actuators (rad), flat - the one vector LeRobot's own policies
+                                (ACT, Diffusion) read besides the state and the images, so they see touch.
 
 An anchor without a camera or glove match (``<NA>`` in aligned.parquet) takes the nearest
 earlier matched message (the first matched one at the start of an episode); the counts
@@ -63,12 +67,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import ConfigError, RecordingError
+from .features import ACTION_LAYOUTS, EE_COLUMNS, ENV_STATE_KEY, FORCE_TARGET_COLUMNS, FORCE_TARGET_KEY, IMAGE_KEY
 from .safety import check_owned, mark_owned
 from .streams import STRETCH_SPREAD, TACTILE_FRAME_HZ, TACTILE_SHAPE, stretch_spread
 
 CODEBASE_VERSION = "v3.0"
 FPS = int(round(TACTILE_FRAME_HZ))
-IMAGE_KEY = "observation.images.fisheye"
 CHUNKS_SIZE = 1000  # files per chunk (LeRobot's default)
 DATA_FILES_SIZE_IN_MB = 100
 VIDEO_FILES_SIZE_IN_MB = 500
@@ -86,11 +90,6 @@ PARTIAL_SUFFIX = ".partial"
 POINTER_FILE = "process.json"
 STAGE_DIRS = {"align": "aligned", "denoise": "denoised", "retarget": "retargeted", "export": "lerobot"}
 RETARGETED_FILE = "retargeted.parquet"
-EE_COLUMNS = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
-FORCE_TARGET_KEY = "action.force_target"
-FORCE_TARGET_COLUMNS = ("force_thumb", "force_index", "force_middle", "force_ring", "force_little")
-ACTION_LAYOUTS = {"position": "action", "force_target": FORCE_TARGET_KEY}
-"""The two action layouts: layout name -> feature (meta/info.json ``dexvitac_action_layouts``)."""
 STATS_KEYS = ("min", "max", "mean", "std", "count")
 
 
@@ -225,6 +224,18 @@ class EpisodeFrames:
     outcome: str | None = None
     action_names: list[str] = field(default_factory=list)
     force_target: np.ndarray | None = None  # (N, 7 + N_hand + 5) float32: action + per-pad target force, N
+    environment_state: np.ndarray | None = None
+
+    @property
+    def hand_names(self) -> list[str]:
+        """The hand actuators' column names (the action after the end-effector pose)."""
+        return list(self.action_names[len(EE_COLUMNS):])
+
+    def add_environment_state(self) -> None:
+        """Fill ``environment_state`` (N, 5*8*16 + N_hand): flat tactile (N) + hand actuators (rad)."""
+        hand = [self.state_names.index(c) for c in self.hand_names]
+        self.environment_state = np.concatenate([self.tactile.reshape(len(self), -1), self.state[:, hand]],
+                                                axis=1).astype(np.float32)
 
     def __len__(self) -> int:
         return int(self.tactile.shape[0])
@@ -234,6 +245,8 @@ class EpisodeFrames:
                "observation.state": self.state, "action": self.action}
         if self.force_target is not None:
             out[FORCE_TARGET_KEY] = self.force_target
+        if self.environment_state is not None:
+            out[ENV_STATE_KEY] = self.environment_state
         return out
 
 
@@ -408,11 +421,17 @@ def _feature(dtype: str, shape: tuple[int, ...], names: Any) -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(shape), "names": names}
 
 
+def environment_state_names(hand_names: list[str]) -> list[str]:
+    """Names of ``observation.environment_state``: tactile_f<finger>_r<row>_c<col>, then the hand actuators."""
+    n, r, c = TACTILE_SHAPE
+    return [f"tactile_f{i}_r{j}_c{k}" for i in range(n) for j in range(r) for k in range(c)] + list(hand_names)
+
+
 def build_features(state_names: list[str], action_names: list[str], image_hw: tuple[int, int],
-                   video: VideoConfig) -> dict[str, Any]:
+                   video: VideoConfig, environment_state: bool = False) -> dict[str, Any]:
     """The info.json ``features`` dict of a DexViTac export (state and action widths from their names)."""
     h, w = image_hw
-    return {
+    features = {
         IMAGE_KEY: {
             "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
             "info": {"video.height": h, "video.width": w, "video.codec": video.codec_name,
@@ -431,6 +450,10 @@ def build_features(state_names: list[str], action_names: list[str], image_hw: tu
         "index": _feature("int64", (1,), None),
         "task_index": _feature("int64", (1,), None),
     }
+    if environment_state:
+        names = environment_state_names(action_names[len(EE_COLUMNS):])
+        features[ENV_STATE_KEY] = _feature("float32", (len(names),), names)
+    return features
 
 
 class _VideoWriter:
@@ -481,6 +504,7 @@ def _episode_tables(frames: EpisodeFrames, e: int, start: int, task_index: int,
         "observation.state": _nested(frames.state),
         "action": _nested(frames.action),
         **({FORCE_TARGET_KEY: _nested(frames.force_target)} if frames.force_target is not None else {}),
+        **({ENV_STATE_KEY: _nested(frames.environment_state)} if frames.environment_state is not None else {}),
         "timestamp": pa.array((frame_index / FPS).astype(np.float32)),
         "frame_index": pa.array(frame_index),
         "episode_index": pa.array(np.full(n, e, np.int64)),
@@ -525,7 +549,7 @@ def check_target(target: Path, layout: ProcessedLayout) -> None:
 
 def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoConfig | None = None,
                    overwrite: bool = False, progress: bool = False, robot_type: str | None = None,
-                   exclude: dict[str, str] | None = None) -> dict[str, Any]:
+                   exclude: dict[str, str] | None = None, environment_state: bool = False) -> dict[str, Any]:
     """Write the passing episodes of a processed folder as a LeRobotDataset v3.0 in ``out_dir``.
 
     Args:
@@ -535,6 +559,8 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
         one is complete). progress: a tqdm bar over episodes. robot_type: for info.json
         (default: ``robot`` of process.json). exclude: passing episodes to leave out
         (episode id -> reason, e.g. a later stage failed on it; kept in meta/dexvitac.json).
+        environment_state: add the flat ``observation.environment_state`` (tactile + hand
+        state, with stats) for LeRobot's own policies.
     Returns:
         the info.json dict.
     Raises:
@@ -589,13 +615,16 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
                 raise RecordingError(layout.retargeted / frames.episode_id, f"state columns {frames.state_names} "
                                      f"differ from the first episode's {state_names}")
             task_index = tasks.setdefault(frames.task, len(tasks))
+            if environment_state:
+                frames.add_environment_state()
             img_stats = ImageStats()
             for k, data in enumerate(frames.jpeg):
                 rgb = bag.decode_jpeg(bytes(data))
                 if writer is None:
                     video_path = tmp / VIDEO_PATH.format(video_key=IMAGE_KEY, chunk_index=0, file_index=0)
                     writer = _VideoWriter(video_path, rgb.shape[:2], video)
-                    features = build_features(state_names, frames.action_names, rgb.shape[:2], video)
+                    features = build_features(state_names, frames.action_names, rgb.shape[:2], video,
+                                              environment_state)
                 if rgb.shape[:2] != tuple(features[IMAGE_KEY]["shape"][:2]):
                     raise RecordingError(frames.episode_id, f"camera frame {k} is {rgb.shape[:2]}, the dataset's video is "
                                          f"{features[IMAGE_KEY]['shape'][:2]}", stream="camera")

@@ -48,7 +48,9 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
+from dexvitac_lib import features
 from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.features import EE_COLUMNS
 from dexvitac_lib.parallel import map_episodes
 from dexvitac_lib.retarget.arm import ArmIK, incremental_ee_poses
 from dexvitac_lib.retarget.human import f_h, frozen_frames
@@ -59,7 +61,6 @@ from dexvitac_lib.sim.sensors import GloveCalibration
 
 RETARGETED_FILE = "retargeted.parquet"
 REPORT_FILE = "retarget_report.json"
-EE_COLUMNS = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
 FLAG_COLUMNS = ("glove_held", "pose_held", "ee_clamped", "unreachable")
 
 
@@ -68,7 +69,7 @@ def hand_columns(robot: str | RobotConfig) -> tuple[str, ...]:
     """``hand_<actuator>`` per actuator of the robot's hand (Inspire: the ``_proximal``
     suffix dropped, e.g. ``hand_index``)."""
     cfg = get_robot(robot) if isinstance(robot, str) else robot
-    return tuple("hand_" + a.removesuffix("_proximal") for a in cfg.hand().actuators)
+    return features.hand_columns(cfg.hand().actuators)
 
 
 def retarget_columns(robot: str | RobotConfig, n_arm_joints: int) -> tuple[str, ...]:

@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import json
 import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -68,9 +68,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..dataset_export import ACTION_LAYOUTS, EE_COLUMNS, FORCE_TARGET_COLUMNS, HAND_COLUMNS
 from ..denoise import DenoiseConfig, StreamingDenoiser
 from ..errors import ConfigError, RecordingError
+from ..features import ACTION_LAYOUTS, EE_COLUMNS, FORCE_TARGET_COLUMNS, hand_columns
 from ..streams import FINGERS, TACTILE_SHAPE, FisheyeIntrinsics
 from . import world
 from .robot import AdmittanceConfig, HandServoConfig, RobotPlatform
@@ -94,17 +94,11 @@ START_EE: dict[str, tuple[tuple[float, float, float], tuple[float, float, float,
 }
 
 
-def hand_names(actuators: tuple[str, ...]) -> tuple[str, ...]:
-    """Dataset column names of the hand actuators (``dataset_export.HAND_COLUMNS`` for a
-    6-actuator Inspire hand, else ``hand_<actuator>``)."""
-    return tuple(HAND_COLUMNS) if len(actuators) == len(HAND_COLUMNS) else tuple(f"hand_{a}" for a in actuators)
-
-
 def action_names(layout: str, actuators: tuple[str, ...]) -> tuple[str, ...]:
     """The names of an action layout's dimensions."""
     if layout not in LAYOUTS:
         raise ConfigError(f"unknown action layout {layout!r}; choose from {LAYOUTS}")
-    names = (*EE_NAMES, *hand_names(actuators))
+    names = (*EE_NAMES, *hand_columns(actuators))
     return names + FORCE_TARGET_NAMES if layout == "force_target" else names
 
 
@@ -206,7 +200,7 @@ class RobotEnv(gym.Env):
         self.actuators = tuple(spec.actuators)
         self.action_names = action_names(self.config.layout, self.actuators)
         self._n_arm = self._arm_dof(robot)
-        self.state_names = tuple(f"arm_j{i + 1}" for i in range(self._n_arm)) + hand_names(self.actuators)
+        self.state_names = tuple(f"arm_j{i + 1}" for i in range(self._n_arm)) + hand_columns(self.actuators)
         na = len(self.actuators)
         lo = np.concatenate([[-1.5] * 3, [-1.0] * 4, kin.lower]).astype(np.float32)
         hi = np.concatenate([[1.5] * 3, [1.0] * 4, kin.upper]).astype(np.float32)

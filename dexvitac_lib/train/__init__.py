@@ -1,1 +1,1 @@
-"""Training stages: visual-anchor self-supervision, stage-1 visuo-tactile pretraining (and ACT, stage 2)."""
+"""Training: the visual anchor's self-supervision, stage 1 (touch-encoder pretraining) and stage 2 (the ACT policy)."""
