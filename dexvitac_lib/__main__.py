@@ -240,6 +240,30 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
     return run
 
 
+@subcommand
+def _evaluate(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("evaluate", help="closed-loop trials of a policy on held-out scenes (Wilson 95 %% intervals)")
+    p.add_argument("--policy", required=True, help="a checkpoint folder, 'hold' (does nothing) or 'oracle' (--demos)")
+    p.add_argument("--task", choices=(*TASK_NAMES, "all"), required=True)
+    p.add_argument("--trials", type=int, default=30, help="trials per task")
+    p.add_argument("--seed-start", type=int, default=1_000_000, help="scene seed of trial 0 (held out from training)")
+    p.add_argument("--out", type=Path, required=True, help="folder for trials.csv, summary.json, videos/")
+    p.add_argument("--workers", type=int, default=1, help="rollouts in parallel (processes)")
+    p.add_argument("--video", action="store_true", help="an MP4 of each task's first trial (fisheye + tactile)")
+    p.add_argument("--dataset", type=Path, default=None, help="a checkpoint's training export (its seeds are held out)")
+    p.add_argument("--demos", type=Path, default=None, help="oracle: a processed folder with retargeted demos")
+    p.add_argument("--robot", default="inspire_xarm6")
+    p.add_argument("--max-duration", type=float, default=None, help="cut each rollout after this many seconds")
+
+    def run(args: argparse.Namespace) -> int:
+        from .eval.evaluate import run_cli
+
+        return run_cli(args)
+
+    p.set_defaults(run=run)
+    return run
+
+
 def _sim_collect():
     """``sim.collect.collect_session`` if the simulated rig is installed, else None."""
     try:
