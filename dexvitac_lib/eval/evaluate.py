@@ -21,8 +21,10 @@
   torch are seeded with the trial's seed in the worker; one torch thread per worker).
 
 Policies (``--policy``): ``hold`` (does nothing), ``oracle`` (replays the retargeted
-demonstrations of a processed folder, ``--demos``), or a checkpoint folder (an ACT
-policy, ``models/act``).
+demonstrations of a processed folder, ``--demos``), a checkpoint folder (an ACT policy,
+``models/act``, with ``--dataset`` its training export), or ``package.module:function``,
+a factory ``function(trial) -> Policy`` (an external policy; it declares its own
+training seeds in its spec, checked per trial).
 """
 from __future__ import annotations
 
@@ -159,8 +161,19 @@ class PolicySource:
     def __post_init__(self) -> None:
         if self.policy == "oracle" and self.demos is None:
             raise ConfigError("the oracle policy replays recorded demonstrations: pass --demos PROCESSED_DIR")
-        if self.policy not in BUILTIN and not Path(self.policy).is_dir():
-            raise ConfigError(f"--policy {self.policy}: neither {' nor '.join(BUILTIN)} nor a checkpoint folder")
+        if self.policy not in BUILTIN and not Path(self.policy).is_dir() and not _is_factory(self.policy):
+            raise ConfigError(f"--policy {self.policy}: neither {', '.join(BUILTIN)}, a checkpoint folder nor "
+                              "a factory 'package.module:function'")
+
+    @property
+    def builtin(self) -> bool:
+        """No training data (hold, oracle, a factory): nothing to hold out."""
+        return self.policy in BUILTIN or _is_factory(self.policy)
+
+
+def _is_factory(policy: str) -> bool:
+    mod, sep, fn = policy.partition(":")
+    return bool(sep) and mod.replace(".", "").replace("_", "").isalnum() and fn.isidentifier() and not Path(policy).exists()
 
 
 def _demo_episodes(demos: str | Path) -> list[tuple[str, str, Path, Path]]:
@@ -201,6 +214,11 @@ def build_policy(source: PolicySource, trial: Trial) -> Policy:
             if eid == trial.demo:
                 return OraclePolicy(rt, bag, source.robot)
         raise ConfigError(f"{source.demos}: no demonstration {trial.demo!r}")
+    if _is_factory(source.policy):  # an external policy: factory(trial) -> Policy
+        import importlib
+
+        mod, _, fn = source.policy.partition(":")
+        return getattr(importlib.import_module(mod), fn)(trial)
     return _cached_checkpoint(source)
 
 
@@ -218,7 +236,7 @@ def _cached_checkpoint(source: PolicySource) -> Policy:
 
 def policy_train_seeds(source: PolicySource) -> dict[str, Any]:
     """The training seeds a policy must be held out from (built-ins: none)."""
-    if source.policy in BUILTIN:
+    if source.builtin:
         return {}
     return dict(_cached_checkpoint(source).spec.train_seeds)
 
@@ -435,7 +453,7 @@ def evaluate(source: PolicySource, out_dir: str | Path, cfg: EvalConfig = EvalCo
             path = write_rollout_video_for(out, r, frames)
             videos[r["task"]] = str(path.relative_to(out))
     write_trials_csv(out / TRIALS_FILE, records)
-    summary = {"policy": source.policy if source.policy in BUILTIN else os.path.relpath(source.policy, out),
+    summary = {"policy": source.policy if source.builtin else os.path.relpath(source.policy, out),
                **summarize(records), "videos": videos,
                "command": command or " ".join(["python -m dexvitac_lib", *sys.argv[1:]]), "git_commit": git_commit(),
                "config": {"source": asdict(source), **asdict(cfg)}, "simulated": True,
@@ -448,7 +466,7 @@ def evaluate(source: PolicySource, out_dir: str | Path, cfg: EvalConfig = EvalCo
 def _check_policy(source: PolicySource, cfg: EvalConfig, trials: Sequence[Trial]) -> None:
     """A checkpoint's robot, action layout, state size and tasks against the evaluation's
     environment, before any rollout (:func:`~.rollout.check_compatible`)."""
-    if source.policy in BUILTIN:
+    if source.builtin:
         return
     from .rollout import check_compatible, make_env
 

@@ -253,6 +253,10 @@ def run_rollout(policy: Policy, trial: Trial, cfg: RolloutConfig = RolloutConfig
     env = make_env(policy.spec, trial, cfg)
     try:
         check_compatible(policy.spec, env, trial.task)
+        if trial.demo is None and int(trial.seed) in set(policy.spec.train_seeds.get(trial.task, ())):
+            raise ConfigError(f"policy '{policy.spec.name}' was trained on the {trial.task} scene of seed {trial.seed}")
+        if hasattr(policy, "set_task"):  # a multi-task policy's task token
+            policy.set_task(trial.task)
         opts = policy.reset_options(trial) if hasattr(policy, "reset_options") else None
         obs, info = env.reset(seed=int(trial.seed), options=opts)
         policy.reset()
