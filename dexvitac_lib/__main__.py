@@ -143,11 +143,14 @@ def _export(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--format", choices=("lerobot",), default="lerobot", help="dataset format (LeRobotDataset v3.0)")
     p.add_argument("--out", type=Path, required=True, help="new dataset folder")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset (once the new one is complete)")
+    p.add_argument("--environment-state", action="store_true",
+                   help="add a flat observation.environment_state (tactile + hand state) for LeRobot's own policies")
 
     def run(args: argparse.Namespace) -> int:
         from .dataset_export import export_lerobot
 
-        info = export_lerobot(args.processed, args.out, overwrite=args.overwrite, progress=True)
+        info = export_lerobot(args.processed, args.out, overwrite=args.overwrite, progress=True,
+                              environment_state=args.environment_state)
         print(f"exported {info['total_episodes']} episodes, {info['total_frames']} frames "
               f"({info['codebase_version']}, {info['fps']} fps) -> {args.out}")
         return 0
@@ -235,6 +238,39 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
                 print(f"  replay {task}: robot {row['robot_success']}/{row['episodes']}, "
                       f"human {row['human_success']}/{row['episodes']}")
         return 0
+
+    p.set_defaults(run=run)
+    return run
+
+
+@subcommand
+def _train(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("train", help="train the ACT policy (b1 / b2 / b3 / full) on an exported dataset (torchrun-ready)")
+    p.add_argument("dataset", type=Path, help="a LeRobot v3.0 export")
+    p.add_argument("--policy", choices=("b1", "b2", "b3", "full"), required=True, help="the variant (paper Table I)")
+    p.add_argument("--pretrained", type=Path, default=None, help="touch encoder folder (save_touch_encoder): b3, full")
+    p.add_argument("--out", type=Path, required=True, help="run folder (last/, best/, history.json)")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=8, help="global batch (split over torchrun processes)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-every", type=int, default=200, help="steps between validation + checkpoint")
+    p.add_argument("--size", choices=("default", "paper", "tiny"), default="default", help="model sizes preset")
+    p.add_argument("--chunk", type=int, default=None, help="chunk size H (default: the preset's)")
+    p.add_argument("--loss", choices=("mse", "l1"), default="mse")
+    p.add_argument("--freeze-touch", action="store_true", help="b3/full: keep the pretrained touch encoder frozen")
+    p.add_argument("--tactile-tokens", choices=("one", "fingers"), default="one")
+    p.add_argument("--action-keys", nargs="+", default=["action"], help="e.g. action action.force_target")
+    p.add_argument("--no-ensemble", action="store_true", help="plain chunk execution instead of temporal ensembling")
+    p.add_argument("--n-action-steps", type=int, default=1, help="with --no-ensemble: actions executed per chunk")
+    p.add_argument("--task", default=None, help="train on this task's episodes only (a per-task policy)")
+    p.add_argument("--visual-features", type=Path, default=None,
+                   help="precomputed (total_frames, D) features (safetensors 'features'); default: the frozen encoder")
+    p.add_argument("--resume", action="store_true", help="continue OUT/last (bit-exact)")
+
+    def run(args: argparse.Namespace) -> int:
+        from .train.train import run_cli
+
+        return run_cli(args)
 
     p.set_defaults(run=run)
     return run
