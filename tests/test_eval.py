@@ -211,3 +211,34 @@ def test_evaluate_writes_the_trial_table_and_a_summary_with_provenance(tmp_path)
         frames = list(c.decode(video=0))
     assert len(frames) == int(rows[0]["steps"])
     assert frames[0].height > frames[0].width  # the tactile strip below the fisheye
+
+
+# ------------------------------------------------------------------ the references
+ORACLE_TASKS = ("erasing",)
+"""The tasks whose open-loop replay of a human demonstration succeeds on the simulated
+robot today (data/sample, inspire_xarm6: erasing_0001 erases 100 %; the pipetting,
+insertion and fruit replays fail - the embodiment gap of sim/replay.py), so the only
+tasks where an oracle can show success."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task, episode", [("erasing", "erasing_0001")])
+def test_the_oracle_succeeds_and_doing_nothing_fails_in_the_same_scene(tmp_path, task, episode):
+    from dexvitac_lib.eval.evaluate import oracle_trials
+    from dexvitac_lib.retarget.stage import retarget_episode
+    from dexvitac_lib.sync import align_episode_dir
+
+    proc = tmp_path / "proc"
+    align_episode_dir(SAMPLE / episode, proc / "aligned" / episode)
+    retarget_episode(proc / "aligned" / episode, SAMPLE / episode, "inspire_xarm6", proc / "retargeted" / episode)
+    (proc / "process.json").write_text(json.dumps({"session_dir": os.path.relpath(SAMPLE, proc), "robot": "inspire_xarm6"}))
+    oracle = PolicySource("oracle", demos=str(proc))
+    trial = oracle_trials(proc, [task], 1)[0]
+    assert trial.demo == episode and trial.seed == json.loads((SAMPLE / episode / "sim_episode.json").read_text())["seed"]
+    full = RolloutConfig()
+    rec_oracle, rec_hold = run_jobs([Job(oracle, trial, full), Job(PolicySource("hold"), trial, full)], workers=2,
+                                    progress=False)
+    assert rec_oracle["status"] == rec_hold["status"] == "ok"
+    assert rec_oracle["sim_s"] == rec_hold["sim_s"]  # both judged after the same time in the same scene
+    assert rec_oracle["success"], rec_oracle["reason"]
+    assert not rec_hold["success"] and rec_hold["failure_mode"] == "coverage"

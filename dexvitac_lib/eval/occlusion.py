@@ -1,0 +1,203 @@
+"""Fig. 9 stand-in: glove joint trajectories vs a vision-based hand tracker under
+hand-object occlusion during a fruit grasp.
+
+**This is a simulated stand-in, not a real tracker.** No vision hand tracker runs offline
+from the packages of this environment (RTMPose needs mmpose / onnx weights, MediaPipe
+Hands its own wheel and model files; neither is installed or downloadable at run time).
+Instead:
+
+1. The fruit demonstration of a recorded episode is re-simulated in its own scene (its
+   ``sim_episode.json``: task, seed, operator; the rig's constructors), the scripted
+   demonstrator driving the human hand at 1 kHz and feeling the true pad forces, as the
+   rig does (the glove, camera and tactile sensor models are not needed for this).
+2. At 60 Hz, 4 keypoints per finger (MCP, PIP, DIP, tip; thumb: CMC, MCP, IP, tip: the
+   hand model's link frames) are taken in the world, and each is tested for visibility
+   from the head/wrist fisheye's centre (``HumanHand.camera_mount_pose``) by ray casting
+   in the scene: a keypoint is occluded when the ray from the camera hits something
+   (an object, or another part of the hand: self-occlusion) more than ``KEYPOINT_TOL_M``
+   before it.
+3. The tracker stand-in: each keypoint's 3-D estimate = truth + white jitter, per axis
+   ``SIGMA_VISIBLE_M`` when visible and ``SIGMA_OCCLUDED_M`` when occluded, plus, while
+   occluded, a piecewise-constant offset (per axis ``SIGMA_JUMP_M``) redrawn at
+   ``JUMP_RATE_HZ`` (a detector that latches onto a wrong hypothesis and jumps: the
+   "step-like mutations" of the paper's Fig. 9). Magnitudes, from published monocular
+   RGB hand-pose benchmarks: unoccluded hands reach ~6-7 mm mean 3-D error (FreiHAND
+   PA-MPJPE, e.g. METRO 6.7 mm, Lin et al. CVPR 2021): per-axis 4 mm gives a mean norm of
+   1.6 x 4 = 6.4 mm; under hand-object occlusion DexYCB reports mean errors of ~13-18 mm
+   over all keypoints, visible ones included (Chao et al., CVPR 2021, Table 5): we give
+   occluded keypoints per-axis 10 mm jitter and 10 mm offsets (mean norm ~23 mm).
+   These are modelling assumptions, stated as such.
+4. Joint angles from keypoints: the flexion at a joint is the angle between the two
+   segments meeting there; the same function on the true keypoints gives the truth.
+   The glove curve is the glove sensor model (:class:`~dexvitac_lib.sim.sensors.GloveModel`,
+   the rig's noise, drift and dropouts, the operator's calibration inverted) on the true
+   joint angles.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..streams import FINGERS
+
+KEYPOINT_TOL_M = 0.012
+"""A ray that first hits the hand within this of the keypoint reached it (the keypoint is
+a joint centre inside a ~8-10 mm radius capsule)."""
+SIGMA_VISIBLE_M = 0.004
+SIGMA_OCCLUDED_M = 0.010
+SIGMA_JUMP_M = 0.010
+JUMP_RATE_HZ = 2.0
+FPS = 60
+
+# per finger: the links whose frames are the keypoints, proximal to distal
+_CHAIN = {"thumb": ("thumb_metacarpal", "thumb_proximal", "thumb_distal", "thumb_pad"),
+          **{f: (f"{f}_proximal", f"{f}_middle", f"{f}_distal", f"{f}_pad") for f in FINGERS if f != "thumb"}}
+JOINTS = {"thumb": "thumb_mcp", "index": "index_pip", "middle": "middle_pip", "ring": "ring_pip", "little": "little_pip"}
+"""The representative joint per finger (Fig. 9: one curve per finger): its flexion is the
+angle at the chain's second keypoint."""
+
+
+@dataclass(frozen=True)
+class OcclusionConfig:
+    """duration_s: simulated seconds from the start of the demonstration; seed: the
+    tracker stand-in's noise."""
+
+    duration_s: float = 6.0
+    seed: int = 0
+
+
+def flexion(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Flexion (rad) at b of the chain a-b-c: 0 when straight. Shapes (..., 3) -> (...)."""
+    u, v = b - a, c - b
+    cos = np.sum(u * v, -1) / np.maximum(np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1), 1e-12)
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConfig()) -> dict[str, Any]:
+    """Re-simulate an episode's demonstration; at 60 Hz: ``t_s`` (T,), ``keypoints``
+    (T, 5, 4, 3) m world, ``visible`` (T, 5, 4) bool, ``q`` (T, 20) rad true joint angles."""
+    import pybullet as p
+
+    from ..sim import world
+    from ..sim.human_hand import HandParams, HumanHand
+    from ..sim.replay import episode_task, load_sim_episode
+    from ..sim.tactile import hand_pressure
+
+    meta = load_sim_episode(bag_dir)
+    task = episode_task(meta, Path(bag_dir) / "sim_episode.json")
+    client = world.connect()
+    try:
+        hand = HumanHand(client, HandParams())
+        task.build(client, hand)
+        names = {p.getJointInfo(hand.body, j, physicsClientId=client)[12].decode(): j
+                 for j in range(p.getNumJoints(hand.body, physicsClientId=client))}
+        links = [[names[n] for n in _CHAIN[f]] for f in FINGERS]
+        dt = world.timestep(client)
+        n = int(round(min(cfg.duration_s, task.duration_s) / dt))
+        touch = np.zeros(len(FINGERS))
+        t_out, kp_out, vis_out, q_out = [], [], [], []
+        frame = 0
+        for k in range(1, n + 1):
+            cmd = task.command((k - 1) * dt, hand, touch)
+            hand.set_wrist_pose(cmd.wrist_pos, cmd.wrist_quat)
+            hand.set_joint_targets(cmd.joints)
+            p.stepSimulation(physicsClientId=client)
+            task.on_step(client, k * dt)
+            touch = hand_pressure(client, hand).sum(axis=(1, 2))
+            if int(k * dt * FPS + 1e-9) <= frame:
+                continue
+            frame += 1
+            kp = np.array([[hand.link_pose(l)[0] for l in chain] for chain in links])  # (5, 4, 3)
+            cam, _ = hand.camera_mount_pose()
+            flat = kp.reshape(-1, 3)
+            hits = p.rayTestBatch([cam.tolist()] * len(flat), flat.tolist(), physicsClientId=client)
+            vis = np.ones(len(flat), bool)
+            for i, h in enumerate(hits):
+                if h[0] >= 0:  # something was hit before the keypoint: visible only if it is the keypoint's surface
+                    vis[i] = np.linalg.norm(np.asarray(h[3]) - flat[i]) <= KEYPOINT_TOL_M
+            t_out.append(k * dt)
+            kp_out.append(kp)
+            vis_out.append(vis.reshape(kp.shape[:2]))
+            q_out.append(hand.joint_angles())
+    finally:
+        world.disconnect(client)
+    return {"t_s": np.asarray(t_out), "keypoints": np.asarray(kp_out), "visible": np.asarray(vis_out),
+            "q": np.asarray(q_out), "episode": Path(bag_dir).name, "operator": meta["operator"]}
+
+
+def tracker_standin(keypoints: np.ndarray, visible: np.ndarray, seed: int = 0) -> np.ndarray:
+    """The monocular tracker's error model (module doc, item 3) applied to true keypoints
+    (T, 5, 4, 3) m with visibility (T, 5, 4): the estimated keypoints, same shape."""
+    rng = np.random.default_rng(seed)
+    T = keypoints.shape[0]
+    sigma = np.where(visible, SIGMA_VISIBLE_M, SIGMA_OCCLUDED_M)[..., None]
+    est = keypoints + sigma * rng.standard_normal(keypoints.shape)
+    # a piecewise-constant offset per keypoint while it is occluded, redrawn at JUMP_RATE_HZ
+    offset = SIGMA_JUMP_M * rng.standard_normal(keypoints.shape[1:])
+    for t in range(T):
+        redraw = rng.random(keypoints.shape[1:3]) < JUMP_RATE_HZ / FPS
+        offset = np.where(redraw[..., None], SIGMA_JUMP_M * rng.standard_normal(keypoints.shape[1:]), offset)
+        est[t] += np.where(visible[t][..., None], 0.0, offset)
+    return est
+
+
+def glove_angles(q: np.ndarray, t_s: np.ndarray, operator: str, seed: int = 0) -> np.ndarray:
+    """The glove sensor model's reading of the true joint angles (T, 20) rad, mapped back
+    to radians with the operator's calibration (what a calibrated glove reports)."""
+    from ..sim.sensors import GloveCalibration, GloveConfig, GloveModel
+
+    cal = GloveCalibration.for_operator(operator)
+    ergo, _ = GloveModel(GloveConfig(), cal, np.random.default_rng(seed)).measure(q, (t_s * 1e9).astype(np.int64))
+    return np.deg2rad((ergo - np.asarray(cal.offset_deg)) / np.asarray(cal.scale))
+
+
+def occlusion_study(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConfig()) -> dict[str, Any]:
+    """Fig. 9's data: per finger the representative joint's flexion (rad) over time from
+    the truth, the glove model and the tracker stand-in, the joint's visibility, and the
+    errors (RMS, and the 95th percentile of the frame-to-frame change: jitter) of glove
+    and tracker against the truth."""
+    from ..sim.human_hand import HUMAN_JOINTS
+
+    sim = simulate_keypoints(bag_dir, cfg)
+    kp, vis = sim["keypoints"], sim["visible"]
+    est = tracker_standin(kp, vis, cfg.seed)
+    glove = glove_angles(sim["q"], sim["t_s"], sim["operator"], cfg.seed)
+    out: dict[str, Any] = {"t_s": sim["t_s"], "episode": sim["episode"], "fingers": {}}
+    for i, f in enumerate(FINGERS):
+        truth = flexion(kp[:, i, 0], kp[:, i, 1], kp[:, i, 2])
+        track = flexion(est[:, i, 0], est[:, i, 1], est[:, i, 2])
+        g = glove[:, HUMAN_JOINTS.index(JOINTS[f])]
+        occluded = ~vis[:, i, :3].all(axis=1)  # the three keypoints that define the angle
+        err = {name: {"rms_deg": float(np.degrees(np.sqrt(np.mean((x - truth) ** 2)))),
+                      "step_p95_deg": float(np.degrees(np.percentile(np.abs(np.diff(x)), 95)))}
+               for name, x in (("glove", g), ("tracker", track))}
+        out["fingers"][f] = {"joint": JOINTS[f], "truth": truth, "glove": g, "tracker": track,
+                             "occluded": occluded, "occluded_share": float(occluded.mean()), "errors": err}
+    return out
+
+
+def fig9(study: dict[str, Any]):
+    """One panel per finger: truth, glove and tracker stand-in (deg) over time, occluded
+    frames shaded."""
+    from .figures import _plt
+
+    plt = _plt()
+    fingers = list(study["fingers"])
+    fig, axes = plt.subplots(len(fingers), 1, figsize=(7, 1.3 * len(fingers)), sharex=True)
+    t = study["t_s"]
+    for ax, f in zip(axes, fingers):
+        d = study["fingers"][f]
+        ax.fill_between(t, 0, 1, where=d["occluded"], transform=ax.get_xaxis_transform(), color="0.85", lw=0)
+        ax.plot(t, np.degrees(d["tracker"]), color="tab:red", lw=0.7, label="vision tracker (stand-in)")
+        ax.plot(t, np.degrees(d["glove"]), color="tab:blue", lw=1.0, label="glove (sensor model)")
+        ax.plot(t, np.degrees(d["truth"]), "k--", lw=0.6, label="truth")
+        ax.set_ylabel(f"{d['joint']}\n(deg)", fontsize=7)
+    axes[0].legend(fontsize=6, ncol=3, loc="upper left")
+    axes[0].set_title(f"Fig. 9 - SIMULATED stand-in (no real tracker): fruit grasp {study['episode']}; "
+                      "grey = keypoints occluded", fontsize=8)
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    return fig
