@@ -288,11 +288,31 @@ def _evaluate(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--video", action="store_true", help="an MP4 of each task's first trial (fisheye + tactile)")
     p.add_argument("--dataset", type=Path, default=None, help="a checkpoint's training export (its seeds are held out)")
     p.add_argument("--demos", type=Path, default=None, help="oracle: a processed folder with retargeted demos")
+    p.add_argument("--visual-weights", type=Path, default=None, help="a checkpoint's visual encoder weights folder")
     p.add_argument("--robot", default="inspire_xarm6")
     p.add_argument("--max-duration", type=float, default=None, help="cut each rollout after this many seconds")
 
     def run(args: argparse.Namespace) -> int:
         from .eval.evaluate import run_cli
+
+        return run_cli(args)
+
+    p.set_defaults(run=run)
+    return run
+
+
+@subcommand
+def _reproduce(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("reproduce", help="a paper result end to end: table1 (collect, pretrain, train, evaluate)")
+    p.add_argument("what", choices=("table1",))
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--quick", action="store_true", help="tiny settings: every stage in minutes (numbers mean nothing)")
+    p.add_argument("--session", default=None, help="reuse this recorded session instead of collecting one")
+    p.add_argument("--trials", type=int, default=None, help="trials per task and policy (default 30; quick 1)")
+    p.add_argument("--workers", type=int, default=None, help="rollout processes (default 2)")
+
+    def run(args: argparse.Namespace) -> int:
+        from .eval.reproduce import run_cli
 
         return run_cli(args)
 

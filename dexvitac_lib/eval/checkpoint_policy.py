@@ -12,8 +12,9 @@ metadata names ``train_seeds``):
 - training seeds: the export's provenance (see :func:`.evaluate.dataset_seeds`);
 - a multi-task policy's task index: the export's ``meta/tasks.parquet``.
 
-The visual encoder (``models/vision``) is built at the first action and must give the
-fingerprint the policy was trained with.
+The visual encoder (``models/vision``: metadata ``visual_encoder``, default fisheye_cnn,
+with its weights from ``visual_weights``, a folder relative to the checkpoint) is built
+at the first action and must give the fingerprint the policy was trained with.
 """
 from __future__ import annotations
 
@@ -81,12 +82,17 @@ def checkpoint_spec(folder: str | Path, dataset: str | Path | None) -> tuple[Pol
 class ACTCheckpointPolicy:
     """An ACT checkpoint behind the evaluator's Policy interface (see the module doc)."""
 
-    def __init__(self, folder: str | Path, dataset: str | Path | None = None):
+    def __init__(self, folder: str | Path, dataset: str | Path | None = None,
+                 visual_weights: str | Path | None = None):
         from ..models.act import load_policy
 
         self.folder = Path(folder)
         self.spec, self._doc = checkpoint_spec(folder, dataset)
         self.dataset = None if dataset is None else Path(dataset)
+        meta = self._doc.get("metadata", {})
+        if visual_weights is None and meta.get("visual_weights"):  # recorded relative to the checkpoint
+            visual_weights = self.folder / meta["visual_weights"]
+        self.visual_weights = visual_weights
         self.policy = load_policy(folder)
         self._task_index: int | None = None
         self._encoder_ready = False
@@ -115,7 +121,8 @@ class ACTCheckpointPolicy:
         except ImportError:
             raise ConfigError("the visual encoder (dexvitac_lib/models/vision.py) is not in this checkout; "
                               "an ACT policy cannot read camera images without it") from None
-        enc = build_visual_encoder()
+        meta = self._doc.get("metadata", {})
+        enc = build_visual_encoder(meta.get("visual_encoder", "fisheye_cnn"), self.visual_weights)
         if want is not None and getattr(enc, "fingerprint", want) != want:
             raise ConfigError(f"{self.folder}: trained on visual features '{want}', this checkout's encoder is "
                               f"'{enc.fingerprint}'")
@@ -133,6 +140,8 @@ class ACTCheckpointPolicy:
         return self.policy.select_action(obs).detach().cpu().numpy().reshape(-1)
 
 
-def load_checkpoint_policy(folder: str | Path, dataset: str | Path | None = None) -> ACTCheckpointPolicy:
-    """An ACT checkpoint folder as a Policy (``dataset``: its training export)."""
-    return ACTCheckpointPolicy(folder, dataset)
+def load_checkpoint_policy(folder: str | Path, dataset: str | Path | None = None,
+                           visual_weights: str | Path | None = None) -> ACTCheckpointPolicy:
+    """An ACT checkpoint folder as a Policy (``dataset``: its training export;
+    ``visual_weights``: its visual encoder's weights, default from its metadata)."""
+    return ACTCheckpointPolicy(folder, dataset, visual_weights)

@@ -151,12 +151,15 @@ class PolicySource:
         robot: embodiment of the built-in policies.
         dataset: a checkpoint's training export (its seeds are held out, its stats and
             task index read).
+        visual_weights: the frozen visual encoder's weights folder (a checkpoint reading
+            camera images; default: the one its metadata names).
     """
 
     policy: str
     demos: str | None = None
     robot: str = DEFAULT_ROBOT
     dataset: str | None = None
+    visual_weights: str | None = None
 
     def __post_init__(self) -> None:
         if self.policy == "oracle" and self.demos is None:
@@ -230,7 +233,7 @@ def _cached_checkpoint(source: PolicySource) -> Policy:
     if source not in _CHECKPOINTS:
         from .checkpoint_policy import load_checkpoint_policy
 
-        _CHECKPOINTS[source] = load_checkpoint_policy(source.policy, source.dataset)
+        _CHECKPOINTS[source] = load_checkpoint_policy(source.policy, source.dataset, source.visual_weights)
     return _CHECKPOINTS[source]
 
 
@@ -505,7 +508,8 @@ def run_cli(args) -> int:
     """``python -m dexvitac_lib evaluate`` (arguments: see ``__main__``)."""
     tasks = TASKS if args.task == "all" else (args.task,)
     source = PolicySource(str(args.policy), demos=None if args.demos is None else str(args.demos), robot=args.robot,
-                          dataset=None if args.dataset is None else str(args.dataset))
+                          dataset=None if args.dataset is None else str(args.dataset),
+                          visual_weights=None if args.visual_weights is None else str(args.visual_weights))
     cfg = EvalConfig(tasks=tasks, trials=args.trials, seed_start=args.seed_start, workers=args.workers,
                      video=args.video, rollout=RolloutConfig(robot=args.robot, max_duration_s=args.max_duration))
     summary = evaluate(source, args.out, cfg)

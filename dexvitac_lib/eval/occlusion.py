@@ -12,10 +12,12 @@ Instead:
    rig does (the glove, camera and tactile sensor models are not needed for this).
 2. At 60 Hz, 4 keypoints per finger (MCP, PIP, DIP, tip; thumb: CMC, MCP, IP, tip: the
    hand model's link frames) are taken in the world, and each is tested for visibility
-   from the head/wrist fisheye's centre (``HumanHand.camera_mount_pose``) by ray casting
-   in the scene: a keypoint is occluded when the ray from the camera hits something
-   (an object, or another part of the hand: self-occlusion) more than ``KEYPOINT_TOL_M``
-   before it.
+   from the fisheye's centre (``HumanHand.camera_mount_pose``: below and behind the
+   wrist, looking along the hand) by ray casting in the scene: a keypoint (a joint centre,
+   inside the finger's capsules) is visible when the first surface the ray from the camera
+   hits belongs to the links meeting at that joint (its own, its parent's or its child's),
+   and occluded when it is anything else: an object, or another part of the hand
+   (self-occlusion).
 3. The tracker stand-in: each keypoint's 3-D estimate = truth + white jitter, per axis
    ``SIGMA_VISIBLE_M`` when visible and ``SIGMA_OCCLUDED_M`` when occluded, plus, while
    occluded, a piecewise-constant offset (per axis ``SIGMA_JUMP_M``) redrawn at
@@ -43,9 +45,6 @@ import numpy as np
 
 from ..streams import FINGERS
 
-KEYPOINT_TOL_M = 0.012
-"""A ray that first hits the hand within this of the keypoint reached it (the keypoint is
-a joint centre inside a ~8-10 mm radius capsule)."""
 SIGMA_VISIBLE_M = 0.004
 SIGMA_OCCLUDED_M = 0.010
 SIGMA_JUMP_M = 0.010
@@ -95,6 +94,8 @@ def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConf
         names = {p.getJointInfo(hand.body, j, physicsClientId=client)[12].decode(): j
                  for j in range(p.getNumJoints(hand.body, physicsClientId=client))}
         links = [[names[n] for n in _CHAIN[f]] for f in FINGERS]
+        parent = {j: p.getJointInfo(hand.body, j, physicsClientId=client)[16] for j in names.values()}
+        near = [{l, parent[l], *(c for c, pa in parent.items() if pa == l)} for chain in links for l in chain]
         dt = world.timestep(client)
         n = int(round(min(cfg.duration_s, task.duration_s) / dt))
         touch = np.zeros(len(FINGERS))
@@ -114,10 +115,7 @@ def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConf
             cam, _ = hand.camera_mount_pose()
             flat = kp.reshape(-1, 3)
             hits = p.rayTestBatch([cam.tolist()] * len(flat), flat.tolist(), physicsClientId=client)
-            vis = np.ones(len(flat), bool)
-            for i, h in enumerate(hits):
-                if h[0] >= 0:  # something was hit before the keypoint: visible only if it is the keypoint's surface
-                    vis[i] = np.linalg.norm(np.asarray(h[3]) - flat[i]) <= KEYPOINT_TOL_M
+            vis = np.array([h[0] < 0 or (h[0] == hand.body and h[1] in near[i]) for i, h in enumerate(hits)])
             t_out.append(k * dt)
             kp_out.append(kp)
             vis_out.append(vis.reshape(kp.shape[:2]))
