@@ -290,6 +290,7 @@ def _evaluate(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--demos", type=Path, default=None, help="oracle: a processed folder with retargeted demos")
     p.add_argument("--visual-weights", type=Path, default=None, help="a checkpoint's visual encoder weights folder")
     p.add_argument("--robot", default="inspire_xarm6")
+    p.add_argument("--layout", choices=("position", "force_target"), default="position", help="the env's action layout")
     p.add_argument("--max-duration", type=float, default=None, help="cut each rollout after this many seconds")
 
     def run(args: argparse.Namespace) -> int:

@@ -242,3 +242,49 @@ def test_the_oracle_succeeds_and_doing_nothing_fails_in_the_same_scene(tmp_path,
     assert rec_oracle["sim_s"] == rec_hold["sim_s"]  # both judged after the same time in the same scene
     assert rec_oracle["success"], rec_oracle["reason"]
     assert not rec_hold["success"] and rec_hold["failure_mode"] == "coverage"
+
+
+# ------------------------------------------------------------------ checkpoints
+def _act_checkpoint(tmp_path, robot: str, action_keys=("action",), action_dim=13, tasks=("erasing",)):
+    """A tiny untrained ACT checkpoint and a stand-in training export (info + provenance)."""
+    from dexvitac_lib.models.act import ACTPolicy, save_policy, tiny_config
+
+    ds = tmp_path / "lerobot"
+    (ds / "meta").mkdir(parents=True)
+    (ds / "meta" / "info.json").write_text(json.dumps({"robot_type": robot, "features": {
+        "observation.images.fisheye": {"shape": [48, 64, 3]}}}))
+    (ds / "meta" / "dexvitac.json").write_text(json.dumps({"session_dir": os.path.relpath(SAMPLE, ds),
+                                                          "episodes": [{"episode_id": "erasing_0001"}]}))
+    cfg = tiny_config(variant="b1", action_keys=tuple(action_keys), action_dim=action_dim, visual_dim=8)
+    ckpt = save_policy(ACTPolicy(cfg), tmp_path / "ckpt", {"dataset": "lerobot", "tasks": list(tasks)})
+    return ckpt, ds
+
+
+def test_a_checkpoint_spec_comes_from_its_config_and_training_export(tmp_path):
+    from dexvitac_lib.eval.checkpoint_policy import checkpoint_spec
+
+    ckpt, ds = _act_checkpoint(tmp_path, "inspire_xarm6")
+    spec, _ = checkpoint_spec(ckpt, ds)
+    seed = json.loads((SAMPLE / "erasing_0001" / "sim_episode.json").read_text())["seed"]
+    assert (spec.robot, spec.layout, spec.action_dim, spec.state_dim) == ("inspire_xarm6", "position", 13, 12)
+    assert spec.tasks == ("erasing",) and spec.train_seeds == {"erasing": (seed,)} and spec.camera_size == (64, 48)
+    with pytest.raises(ConfigError, match="pass --dataset"):
+        checkpoint_spec(ckpt, None)
+    with pytest.raises(ConfigError, match="trial.*training scenes"):
+        evaluate(PolicySource(str(ckpt), dataset=str(ds)), tmp_path / "ev",
+                 EvalConfig(tasks=("erasing",), trials=2, seed_start=seed - 1, rollout=SHORT))
+    with pytest.raises(ConfigError, match=r"not trained on \['fruit'\]"):
+        evaluate(PolicySource(str(ckpt), dataset=str(ds)), tmp_path / "ev", EvalConfig(tasks=("fruit",), trials=1))
+
+
+@pytest.mark.parametrize("robot, keys, dim, match", [
+    ("allegro_xarm6", ("action",), 13, "for robot 'allegro_xarm6', evaluation on 'inspire_xarm6'"),
+    ("inspire_xarm6", ("action", "action.force_target"), 18, "action layout 'force_target'"),
+])
+def test_a_checkpoint_for_another_robot_or_action_layout_is_refused_before_any_rollout(tmp_path, robot, keys, dim,
+                                                                                       match):
+    ckpt, ds = _act_checkpoint(tmp_path, robot, keys, dim)
+    with pytest.raises(ConfigError, match=match):
+        evaluate(PolicySource(str(ckpt), dataset=str(ds)), tmp_path / "ev",
+                 EvalConfig(tasks=("erasing",), trials=1, rollout=SHORT))
+    assert not (tmp_path / "ev" / "trials.csv").exists()

@@ -38,7 +38,7 @@ import sys
 import time
 import traceback
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any, Sequence
@@ -445,8 +445,7 @@ def evaluate(source: PolicySource, out_dir: str | Path, cfg: EvalConfig = EvalCo
     for t in trials:
         rc = cfg.rollout
         if cfg.video and first[t.task] == t.index:
-            rc = RolloutConfig(robot=rc.robot, camera_size=rc.camera_size or (160, 160),
-                               max_duration_s=rc.max_duration_s, record_frames=True)
+            rc = replace(rc, camera_size=rc.camera_size or (160, 160), record_frames=True)
         jobs.append(Job(source, t, rc))
     records = run_jobs(jobs, cfg.workers, progress)
     videos = {}
@@ -511,7 +510,7 @@ def run_cli(args) -> int:
                           dataset=None if args.dataset is None else str(args.dataset),
                           visual_weights=None if args.visual_weights is None else str(args.visual_weights))
     cfg = EvalConfig(tasks=tasks, trials=args.trials, seed_start=args.seed_start, workers=args.workers,
-                     video=args.video, rollout=RolloutConfig(robot=args.robot, max_duration_s=args.max_duration))
+                     video=args.video, rollout=RolloutConfig(robot=args.robot, layout=args.layout, max_duration_s=args.max_duration))
     summary = evaluate(source, args.out, cfg)
     for task, row in summary["per_task"].items():
         lo, hi = row["ci95"]

@@ -12,12 +12,18 @@ Instead:
    rig does (the glove, camera and tactile sensor models are not needed for this).
 2. At 60 Hz, 4 keypoints per finger (MCP, PIP, DIP, tip; thumb: CMC, MCP, IP, tip: the
    hand model's link frames) are taken in the world, and each is tested for visibility
-   from the fisheye's centre (``HumanHand.camera_mount_pose``: below and behind the
-   wrist, looking along the hand) by ray casting in the scene: a keypoint (a joint centre,
+   from a camera by ray casting in the scene, for two viewpoints: the rig's fisheye
+   (``HumanHand.camera_mount_pose``: below and behind the wrist, looking along the
+   palmar side of the hand) and an egocentric head camera (``HEAD_CAMERA_M``, fixed in
+   the world above and behind the workspace, where a person's eyes or a head-mounted
+   camera are). A keypoint (a joint centre,
    inside the finger's capsules) is visible when the first surface the ray from the camera
    hits belongs to the links meeting at that joint (its own, its parent's or its child's),
    and occluded when it is anything else: an object, or another part of the hand
-   (self-occlusion).
+   (self-occlusion). From the wrist fisheye the pinch posture's curled fingers hide their
+   own PIP joints almost all the time (self-occlusion); from the head the view is
+   dorsal and the occlusion comes and goes with the grasp, as in the paper's Fig. 9.
+   The tracker stand-in runs on the viewpoint of ``OcclusionConfig.viewpoint``.
 3. The tracker stand-in: each keypoint's 3-D estimate = truth + white jitter, per axis
    ``SIGMA_VISIBLE_M`` when visible and ``SIGMA_OCCLUDED_M`` when occluded, plus, while
    occluded, a piecewise-constant offset (per axis ``SIGMA_JUMP_M``) redrawn at
@@ -45,6 +51,10 @@ import numpy as np
 
 from ..streams import FINGERS
 
+HEAD_CAMERA_M = (-0.15, 0.0, 0.55)
+"""An egocentric viewpoint (world, m): ~40 cm behind and ~55 cm above the table's near
+part, where a seated person's eyes are relative to the hand's workspace."""
+VIEWPOINTS = ("head", "fisheye")
 SIGMA_VISIBLE_M = 0.004
 SIGMA_OCCLUDED_M = 0.010
 SIGMA_JUMP_M = 0.010
@@ -62,10 +72,19 @@ angle at the chain's second keypoint."""
 @dataclass(frozen=True)
 class OcclusionConfig:
     """duration_s: simulated seconds from the start of the demonstration; seed: the
-    tracker stand-in's noise."""
+    tracker stand-in's noise; viewpoint: the tracker's camera ("head" or "fisheye")."""
 
     duration_s: float = 6.0
     seed: int = 0
+    viewpoint: str = "head"
+
+    def __post_init__(self) -> None:
+        from ..errors import ConfigError
+
+        if self.viewpoint not in VIEWPOINTS:
+            raise ConfigError(f"OcclusionConfig.viewpoint must be one of {VIEWPOINTS}, got {self.viewpoint!r}")
+        if not self.duration_s > 0:
+            raise ConfigError(f"OcclusionConfig.duration_s must be > 0, got {self.duration_s}")
 
 
 def flexion(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -77,7 +96,8 @@ def flexion(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConfig()) -> dict[str, Any]:
     """Re-simulate an episode's demonstration; at 60 Hz: ``t_s`` (T,), ``keypoints``
-    (T, 5, 4, 3) m world, ``visible`` (T, 5, 4) bool, ``q`` (T, 20) rad true joint angles."""
+    (T, 5, 4, 3) m world, ``visible`` {viewpoint: (T, 5, 4) bool}, ``q`` (T, 20) rad true
+    joint angles."""
     import pybullet as p
 
     from ..sim import world
@@ -99,7 +119,8 @@ def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConf
         dt = world.timestep(client)
         n = int(round(min(cfg.duration_s, task.duration_s) / dt))
         touch = np.zeros(len(FINGERS))
-        t_out, kp_out, vis_out, q_out = [], [], [], []
+        t_out, kp_out, q_out = [], [], []
+        vis_out: dict[str, list[np.ndarray]] = {v: [] for v in VIEWPOINTS}
         frame = 0
         for k in range(1, n + 1):
             cmd = task.command((k - 1) * dt, hand, touch)
@@ -112,17 +133,18 @@ def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConf
                 continue
             frame += 1
             kp = np.array([[hand.link_pose(l)[0] for l in chain] for chain in links])  # (5, 4, 3)
-            cam, _ = hand.camera_mount_pose()
             flat = kp.reshape(-1, 3)
-            hits = p.rayTestBatch([cam.tolist()] * len(flat), flat.tolist(), physicsClientId=client)
-            vis = np.array([h[0] < 0 or (h[0] == hand.body and h[1] in near[i]) for i, h in enumerate(hits)])
+            for view, cam in (("head", np.asarray(HEAD_CAMERA_M)), ("fisheye", hand.camera_mount_pose()[0])):
+                hits = p.rayTestBatch([cam.tolist()] * len(flat), flat.tolist(), physicsClientId=client)
+                vis = np.array([h[0] < 0 or (h[0] == hand.body and h[1] in near[i]) for i, h in enumerate(hits)])
+                vis_out[view].append(vis.reshape(kp.shape[:2]))
             t_out.append(k * dt)
             kp_out.append(kp)
-            vis_out.append(vis.reshape(kp.shape[:2]))
             q_out.append(hand.joint_angles())
     finally:
         world.disconnect(client)
-    return {"t_s": np.asarray(t_out), "keypoints": np.asarray(kp_out), "visible": np.asarray(vis_out),
+    return {"t_s": np.asarray(t_out), "keypoints": np.asarray(kp_out),
+            "visible": {v: np.asarray(x) for v, x in vis_out.items()},
             "q": np.asarray(q_out), "episode": Path(bag_dir).name, "operator": meta["operator"]}
 
 
@@ -160,10 +182,12 @@ def occlusion_study(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConfig(
     from ..sim.human_hand import HUMAN_JOINTS
 
     sim = simulate_keypoints(bag_dir, cfg)
-    kp, vis = sim["keypoints"], sim["visible"]
+    kp, vis = sim["keypoints"], sim["visible"][cfg.viewpoint]
     est = tracker_standin(kp, vis, cfg.seed)
     glove = glove_angles(sim["q"], sim["t_s"], sim["operator"], cfg.seed)
-    out: dict[str, Any] = {"t_s": sim["t_s"], "episode": sim["episode"], "fingers": {}}
+    out: dict[str, Any] = {"t_s": sim["t_s"], "episode": sim["episode"], "viewpoint": cfg.viewpoint, "fingers": {},
+                           "occluded_share": {v: {f: float((~x[:, i, :3].all(axis=1)).mean()) for i, f in enumerate(FINGERS)}
+                                              for v, x in sim["visible"].items()}}
     for i, f in enumerate(FINGERS):
         truth = flexion(kp[:, i, 0], kp[:, i, 1], kp[:, i, 2])
         track = flexion(est[:, i, 0], est[:, i, 1], est[:, i, 2])
@@ -194,8 +218,8 @@ def fig9(study: dict[str, Any]):
         ax.plot(t, np.degrees(d["truth"]), "k--", lw=0.6, label="truth")
         ax.set_ylabel(f"{d['joint']}\n(deg)", fontsize=7)
     axes[0].legend(fontsize=6, ncol=3, loc="upper left")
-    axes[0].set_title(f"Fig. 9 - SIMULATED stand-in (no real tracker): fruit grasp {study['episode']}; "
-                      "grey = keypoints occluded", fontsize=8)
+    axes[0].set_title(f"Fig. 9 - SIMULATED stand-in (no real tracker): fruit grasp {study['episode']}, "
+                      f"{study['viewpoint']} view; grey = keypoints occluded", fontsize=8)
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
     return fig

@@ -96,6 +96,8 @@ class RolloutConfig:
 
     Attributes:
         robot: embodiment (must match the policy's).
+        layout: the environment's action layout, "position" (the paper's) or
+            "force_target" (must match the policy's, unless it acts in joint space).
         camera_size: (width, height) px of the fisheye, None = no rendering (the
             policy's own size wins when it reads images).
         max_duration_s: cut a rollout after this long (None: the env's, 1.5 x the task's
@@ -104,11 +106,14 @@ class RolloutConfig:
     """
 
     robot: str = DEFAULT_ROBOT
+    layout: str = "position"
     camera_size: tuple[int, int] | None = None
     max_duration_s: float | None = None
     record_frames: bool = False
 
     def __post_init__(self) -> None:
+        if self.layout not in ("position", "force_target"):
+            raise ConfigError(f"RolloutConfig.layout must be position or force_target, got {self.layout!r}")
         if self.max_duration_s is not None and self.max_duration_s <= 0:
             raise ConfigError(f"RolloutConfig.max_duration_s must be > 0, got {self.max_duration_s}")
         if self.camera_size is not None and (len(self.camera_size) != 2 or min(self.camera_size) < 16):
@@ -228,12 +233,11 @@ def failure_mode(task: str, success: bool, reason: str, stats: dict[str, Any],
 
 # ----------------------------------------------------------------------- rollout ----
 def make_env(spec: PolicySpec, trial: Trial, cfg: RolloutConfig):
-    """The RobotEnv of one trial for a policy (layout and camera from its spec)."""
+    """The RobotEnv of one trial (the camera at the size the policy reads, if it does)."""
     from ..sim.env import EnvConfig, RobotEnv
 
-    layout = "position" if spec.layout == "joints" else spec.layout
     camera = spec.camera_size or cfg.camera_size
-    env_cfg = EnvConfig(task=trial.task, robot=cfg.robot, layout=layout, seed=int(trial.seed), operator=trial.operator,
+    env_cfg = EnvConfig(task=trial.task, robot=cfg.robot, layout=cfg.layout, seed=int(trial.seed), operator=trial.operator,
                         camera_size=None if camera is None else tuple(camera), max_duration_s=cfg.max_duration_s,
                         expect_hidden=trial.expect_hidden)
     return RobotEnv(env_cfg)
