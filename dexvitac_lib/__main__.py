@@ -304,11 +304,13 @@ def _evaluate(sub: argparse._SubParsersAction) -> Runner:
 
 @subcommand
 def _reproduce(sub: argparse._SubParsersAction) -> Runner:
-    p = sub.add_parser("reproduce", help="a paper result end to end: table1 (collect, pretrain, train, evaluate)")
-    p.add_argument("what", choices=("table1",))
+    p = sub.add_parser("reproduce", help="a paper result end to end: table1 (collect, pretrain, train, evaluate), "
+                                         "fig9 (occlusion stand-in)")
+    p.add_argument("what", choices=("table1", "fig9"))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--quick", action="store_true", help="tiny settings: every stage in minutes (numbers mean nothing)")
-    p.add_argument("--session", default=None, help="reuse this recorded session instead of collecting one")
+    p.add_argument("--session", default=None, help="table1: reuse this recorded session instead of collecting one; "
+                                                   "fig9: the fruit episode (default data/sample/fruit_0000)")
     p.add_argument("--trials", type=int, default=None, help="trials per task and policy (default 30; quick 1)")
     p.add_argument("--workers", type=int, default=None, help="rollout processes (default 2)")
 

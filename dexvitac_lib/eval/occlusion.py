@@ -14,16 +14,14 @@ Instead:
    hand model's link frames) are taken in the world, and each is tested for visibility
    from a camera by ray casting in the scene, for two viewpoints: the rig's fisheye
    (``HumanHand.camera_mount_pose``: below and behind the wrist, looking along the
-   palmar side of the hand) and an egocentric head camera (``HEAD_CAMERA_M``, fixed in
-   the world above and behind the workspace, where a person's eyes or a head-mounted
-   camera are). A keypoint (a joint centre,
+   palmar side of the hand) and two fixed cameras (``FIXED_CAMERAS_M``: a head view from
+   above and behind, a third-person view from across the table). A keypoint (a joint centre,
    inside the finger's capsules) is visible when the first surface the ray from the camera
-   hits belongs to the links meeting at that joint (its own, its parent's or its child's),
+   hits belongs to the links meeting at that joint (its own, its parent's - and for a
+   knuckle the palm - or its child's),
    and occluded when it is anything else: an object, or another part of the hand
-   (self-occlusion). From the wrist fisheye the pinch posture's curled fingers hide their
-   own PIP joints almost all the time (self-occlusion); from the head the view is
-   dorsal and the occlusion comes and goes with the grasp, as in the paper's Fig. 9.
-   The tracker stand-in runs on the viewpoint of ``OcclusionConfig.viewpoint``.
+   (self-occlusion). The tracker stand-in runs on the viewpoint of
+   ``OcclusionConfig.viewpoint``; the study reports every viewpoint's occluded share.
 3. The tracker stand-in: each keypoint's 3-D estimate = truth + white jitter, per axis
    ``SIGMA_VISIBLE_M`` when visible and ``SIGMA_OCCLUDED_M`` when occluded, plus, while
    occluded, a piecewise-constant offset (per axis ``SIGMA_JUMP_M``) redrawn at
@@ -43,6 +41,7 @@ Instead:
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,10 +50,12 @@ import numpy as np
 
 from ..streams import FINGERS
 
-HEAD_CAMERA_M = (-0.15, 0.0, 0.55)
-"""An egocentric viewpoint (world, m): ~40 cm behind and ~55 cm above the table's near
-part, where a seated person's eyes are relative to the hand's workspace."""
-VIEWPOINTS = ("head", "fisheye")
+FIXED_CAMERAS_M = {"head": (-0.15, 0.0, 0.55), "front": (0.75, 0.25, 0.30)}
+"""Fixed viewpoints (world, m): ``head`` ~40 cm behind and ~55 cm above the table's near
+part (a seated person's eyes, or a head-mounted camera); ``front`` a third-person camera
+across the table, level with the hand's workspace."""
+VIEWPOINTS = ("fisheye", "front", "head")
+FISHEYE_FOV_DEG = 177.0  # GoPro Max Lens Mod 2.0 (the paper)
 SIGMA_VISIBLE_M = 0.004
 SIGMA_OCCLUDED_M = 0.010
 SIGMA_JUMP_M = 0.010
@@ -72,11 +73,12 @@ angle at the chain's second keypoint."""
 @dataclass(frozen=True)
 class OcclusionConfig:
     """duration_s: simulated seconds from the start of the demonstration; seed: the
-    tracker stand-in's noise; viewpoint: the tracker's camera ("head" or "fisheye")."""
+    tracker stand-in's noise; viewpoint: the tracker's camera ("fisheye": the rig's
+    own, the default; "front", "head": fixed cameras)."""
 
     duration_s: float = 6.0
     seed: int = 0
-    viewpoint: str = "head"
+    viewpoint: str = "fisheye"
 
     def __post_init__(self) -> None:
         from ..errors import ConfigError
@@ -115,7 +117,10 @@ def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConf
                  for j in range(p.getNumJoints(hand.body, physicsClientId=client))}
         links = [[names[n] for n in _CHAIN[f]] for f in FINGERS]
         parent = {j: p.getJointInfo(hand.body, j, physicsClientId=client)[16] for j in names.values()}
-        near = [{l, parent[l], *(c for c, pa in parent.items() if pa == l)} for chain in links for l in chain]
+        # the links that meet at a keypoint: its own, its parent and grandparent (a finger's MCP
+        # sits at the palm's edge) and its children
+        near = [{l, parent[l], parent.get(parent[l], -1), *(c for c, pa in parent.items() if pa == l)}
+                for chain in links for l in chain]
         dt = world.timestep(client)
         n = int(round(min(cfg.duration_s, task.duration_s) / dt))
         touch = np.zeros(len(FINGERS))
@@ -134,9 +139,15 @@ def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConf
             frame += 1
             kp = np.array([[hand.link_pose(l)[0] for l in chain] for chain in links])  # (5, 4, 3)
             flat = kp.reshape(-1, 3)
-            for view, cam in (("head", np.asarray(HEAD_CAMERA_M)), ("fisheye", hand.camera_mount_pose()[0])):
+            fish_pos, fish_quat = hand.camera_mount_pose()
+            cams = {**{v: np.asarray(c) for v, c in FIXED_CAMERAS_M.items()}, "fisheye": fish_pos}
+            for view, cam in cams.items():
                 hits = p.rayTestBatch([cam.tolist()] * len(flat), flat.tolist(), physicsClientId=client)
                 vis = np.array([h[0] < 0 or (h[0] == hand.body and h[1] in near[i]) for i, h in enumerate(hits)])
+                if view == "fisheye":  # and inside the lens's field of view
+                    axis = np.asarray(p.getMatrixFromQuaternion(fish_quat)).reshape(3, 3)[:, 2]
+                    ray = (flat - fish_pos) / np.linalg.norm(flat - fish_pos, axis=1, keepdims=True)
+                    vis &= np.degrees(np.arccos(np.clip(ray @ axis, -1, 1))) <= FISHEYE_FOV_DEG / 2
                 vis_out[view].append(vis.reshape(kp.shape[:2]))
             t_out.append(k * dt)
             kp_out.append(kp)
@@ -223,3 +234,41 @@ def fig9(study: dict[str, Any]):
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
     return fig
+
+
+STUDY_FILE = "occlusion.npz"
+SUMMARY_FILE = "occlusion.json"
+
+
+def save_study(study: dict[str, Any], out_dir: str | Path) -> Path:
+    """``out_dir/occlusion.npz`` (the curves, float32 rad, and occlusion flags) and
+    ``out_dir/occlusion.json`` (episode, viewpoint, occluded shares, errors)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    arrays = {"t_s": study["t_s"].astype(np.float32)}
+    for f, d in study["fingers"].items():
+        for k in ("truth", "glove", "tracker"):
+            arrays[f"{f}/{k}"] = np.asarray(d[k], np.float32)
+        arrays[f"{f}/occluded"] = np.asarray(d["occluded"], bool)
+    np.savez_compressed(out / STUDY_FILE, **arrays)
+    summary = {"episode": study["episode"], "viewpoint": study["viewpoint"], "simulated_stand_in": True,
+               "occluded_share": study["occluded_share"],
+               "joints": {f: d["joint"] for f, d in study["fingers"].items()},
+               "errors": {f: d["errors"] for f, d in study["fingers"].items()},
+               "tracker_model": {"sigma_visible_m": SIGMA_VISIBLE_M, "sigma_occluded_m": SIGMA_OCCLUDED_M,
+                                 "sigma_jump_m": SIGMA_JUMP_M, "jump_rate_hz": JUMP_RATE_HZ}}
+    (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    return out
+
+
+def load_study(out_dir: str | Path) -> dict[str, Any]:
+    """What :func:`save_study` wrote, in :func:`occlusion_study`'s layout (for :func:`fig9`)."""
+    out = Path(out_dir)
+    summary = json.loads((out / SUMMARY_FILE).read_text())
+    with np.load(out / STUDY_FILE) as z:
+        study = {"t_s": z["t_s"], "episode": summary["episode"], "viewpoint": summary["viewpoint"],
+                 "occluded_share": summary["occluded_share"], "fingers": {}}
+        for f, joint in summary["joints"].items():
+            study["fingers"][f] = {"joint": joint, "errors": summary["errors"][f],
+                                   **{k: z[f"{f}/{k}"] for k in ("truth", "glove", "tracker", "occluded")}}
+    return study

@@ -238,10 +238,26 @@ def reproduce_table1(out: str | Path, cfg: Table1Config = Table1Config(), *, qui
     return {"summaries": sums, "files": files, **run}
 
 
+def reproduce_fig9(out: str | Path, episode: str | Path = "data/sample/fruit_0000") -> dict[str, Any]:
+    """Fig. 9's simulated stand-in (:mod:`.occlusion`) for a recorded fruit episode ->
+    ``out/occlusion.{npz,json}`` and ``out/fig9.png``."""
+    from .occlusion import fig9, occlusion_study, save_study
+
+    study = occlusion_study(episode)
+    save_study(study, out)
+    fig9(study).savefig(Path(out) / "fig9.png", dpi=90)
+    return study
+
+
 def run_cli(args) -> int:
-    """``python -m dexvitac_lib reproduce table1`` (arguments: see ``__main__``)."""
-    if args.what != "table1":
-        raise ConfigError(f"reproduce: unknown target {args.what!r} (known: table1)")
+    """``python -m dexvitac_lib reproduce table1|fig9`` (arguments: see ``__main__``)."""
+    if args.what == "fig9":
+        study = reproduce_fig9(args.out, args.session or "data/sample/fruit_0000")
+        for f, d in study["fingers"].items():
+            e = d["errors"]
+            print(f"{d['joint']:12s} occluded {100 * d['occluded_share']:3.0f} %  RMS glove {e['glove']['rms_deg']:.1f} deg, "
+                  f"tracker stand-in {e['tracker']['rms_deg']:.1f} deg")
+        return 0
     cfg = QUICK if args.quick else Table1Config()
     over = {k: v for k, v in (("trials", args.trials), ("workers", args.workers), ("session", args.session)) if v is not None}
     cfg = replace(cfg, **over)
