@@ -13,19 +13,11 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ..figures import _plt
 from ..session import Session, demos_per_hour
 from .paper import FIG7_DEMOS_PER_HOUR, FIG7_HUMAN, FIG7_MEAN_S, FIG7_S_PER_DEMO, FIG7_TELEOP, TABLE1_PCT
 
 TASK_ORDER = ("pipetting", "erasing", "insertion", "fruit")
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def efficiency_table(session: Session) -> dict[str, dict[str, float]]:
