@@ -276,6 +276,30 @@ class VideoFrames:
         return chunk[j]
 
 
+def read_video_frames(root: str | Path, info: dict[str, Any], episodes: list[dict[str, Any]],
+                      key: str = IMAGE_KEY) -> np.ndarray:
+    """(total_frames, H, W, 3) uint8: every dataset frame's image in ``index`` order, decoded
+    sequentially through :class:`VideoFrames`. All in memory: for one-off passes over a whole
+    dataset (the visual feature cache, the visual anchor's self-supervision); training reads
+    frames through :class:`ChunkDataset`, whose memory stays bounded."""
+    root = Path(root)
+    fps = info["fps"]
+    h, w, _ = info["features"][key]["shape"]
+    out = np.zeros((info["total_frames"], h, w, 3), np.uint8)
+    videos: dict[tuple[int, int], VideoFrames] = {}
+    for ep in episodes:
+        f = (ep[f"videos/{key}/chunk_index"], ep[f"videos/{key}/file_index"])
+        if f not in videos:
+            videos[f] = VideoFrames(root / VIDEO_PATH.format(video_key=key, chunk_index=f[0], file_index=f[1]),
+                                    chunk_frames=256, max_chunks=1)
+        first = int(round(ep[f"videos/{key}/from_timestamp"] * fps))
+        for j in range(ep["length"]):
+            out[ep["dataset_from_index"] + j] = videos[f].frame(first + j)
+    for v in videos.values():
+        v.close()
+    return out
+
+
 # =========================================================================== split
 def split_episodes(episode_indices: Sequence[int], val_fraction: float = 0.2, seed: int = 0) -> tuple[list[int], list[int]]:
     """A seeded episode-level (train, validation) split.
