@@ -41,6 +41,7 @@ import torch
 import torch.utils.data
 
 from .dataset_export import INFO_PATH, STATS_PATH, VIDEO_PATH, check_complete
+from .features import IMAGE_KEY
 from .dataset_normalize import NORM_EPS, Normalizer  # noqa: F401 - NORM_EPS re-exported
 from .errors import ConfigError, RecordingError
 
