@@ -309,3 +309,24 @@ def test_ddp_two_processes_equal_one_process(dataset, tmp_path):
             # every logit), so Adam turns float round-off into +-lr steps: compare q and v parts only
             x, y = torch.cat([x[:d], x[2 * d:]]), torch.cat([y[:d], y[2 * d:]])
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6, msg=f"parameter {k} differs between 1 and 2 processes")
+
+
+def test_cls_readout_equals_a_full_encoder_layer():
+    """The CVAE's last layer computed for CLS alone gives the CLS output of the full layer."""
+    from dexvitac_lib.models.act.modeling import ClsReadout, _encoder
+
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    full, cls = _encoder(cfg, 1).eval(), ClsReadout(cfg).eval()
+    layer = full.layers[0]
+    cls.norm1.load_state_dict(layer.norm1.state_dict())
+    cls.norm2.load_state_dict(layer.norm2.state_dict())
+    cls.attn.load_state_dict(layer.self_attn.state_dict())
+    cls.ff[0].load_state_dict(layer.linear1.state_dict())
+    cls.ff[3].load_state_dict(layer.linear2.state_dict())
+    cls.norm_out.load_state_dict(full.norm.state_dict())
+    x = torch.randn(3, 12, cfg.dim_model)
+    mask = torch.zeros(3, 12, dtype=torch.bool)
+    mask[1, 7:] = True
+    with torch.no_grad():
+        torch.testing.assert_close(cls(x, mask), full(x, src_key_padding_mask=mask)[:, 0], rtol=1e-5, atol=1e-5)
