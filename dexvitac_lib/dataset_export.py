@@ -32,7 +32,7 @@ Features (per frame):
                                 base frame) + the hand actuators (rad), the retargeted target at t
                                 (N_hand from the robot's definition: Inspire 6, Allegro 16; the
                                 names are in info.json's ``features``)
-    action.force_target         float32 (7 + N_hand + 5,): ``action`` + a target normal force per pad
+    action.force_target         float32 (5,): a target normal force per pad
                                 (N, thumb..little): the human's denoised tactile summed per pad
                                 (the force-target layout of ``sim.env``; info.json lists both)
     timestamp (frame_index / fps, s), frame_index, episode_index, index, task_index.
@@ -223,7 +223,7 @@ class EpisodeFrames:
     state_names: list[str] = field(default_factory=list)
     outcome: str | None = None
     action_names: list[str] = field(default_factory=list)
-    force_target: np.ndarray | None = None  # (N, 7 + N_hand + 5) float32: action + per-pad target force, N
+    force_target: np.ndarray | None = None  # (N, 5) float32: per-pad target normal force, N
     environment_state: np.ndarray | None = None
 
     @property
@@ -306,7 +306,7 @@ def load_episode_frames(layout: ProcessedLayout, episode_id: str, task: str, bag
     glove = stretch_spread(np.asarray(ep["glove"].fields["ergonomics"], np.float32)[glove_idx]).astype(np.float32)
     frames = EpisodeFrames(episode_id, task, tactile, glove, state, action, jpeg, filled, [*arm_cols, *hand_cols],
                            action_names=[*EE_COLUMNS, *hand_cols])
-    frames.force_target = np.concatenate([action, tactile.sum(axis=(2, 3))], axis=1).astype(np.float32)
+    frames.force_target = tactile.sum(axis=(2, 3)).astype(np.float32)
     check_finite(frames)
     return frames
 
@@ -442,8 +442,7 @@ def build_features(state_names: list[str], action_names: list[str], image_hw: tu
         "observation.glove": _feature("float32", (len(STRETCH_SPREAD),), list(STRETCH_SPREAD)),
         "observation.state": _feature("float32", (len(state_names),), list(state_names)),
         "action": _feature("float32", (len(action_names),), list(action_names)),
-        FORCE_TARGET_KEY: _feature("float32", (len(action_names) + len(FORCE_TARGET_COLUMNS),),
-                                   [*action_names, *FORCE_TARGET_COLUMNS]),
+        FORCE_TARGET_KEY: _feature("float32", (len(FORCE_TARGET_COLUMNS),), list(FORCE_TARGET_COLUMNS)),
         "timestamp": _feature("float32", (1,), None),
         "frame_index": _feature("int64", (1,), None),
         "episode_index": _feature("int64", (1,), None),
@@ -663,7 +662,7 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
             "splits": {"train": f"0:{len(episodes_rows)}"},
             "data_path": DATA_PATH, "video_path": VIDEO_PATH, "features": features,
             # extra key (LeRobot ignores it): which feature carries which action layout
-            "dexvitac_action_layouts": ACTION_LAYOUTS,
+            "dexvitac_action_layouts": {k: list(v) for k, v in ACTION_LAYOUTS.items()},
         }
         (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
     except BaseException:

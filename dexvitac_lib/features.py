@@ -13,8 +13,9 @@ ENV_STATE_KEY = "observation.environment_state"
 EE_COLUMNS = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
 FORCE_TARGET_KEY = "action.force_target"
 FORCE_TARGET_COLUMNS = ("force_thumb", "force_index", "force_middle", "force_ring", "force_little")
-# the two action layouts: layout name -> feature (meta/info.json ``dexvitac_action_layouts``)
-ACTION_LAYOUTS = {"position": "action", "force_target": FORCE_TARGET_KEY}
+# the two action layouts: layout name -> the features concatenated into one action vector
+# (meta/info.json ``dexvitac_action_layouts``): position (7 + N_hand), force_target (7 + N_hand + 5)
+ACTION_LAYOUTS = {"position": ("action",), "force_target": ("action", FORCE_TARGET_KEY)}
 
 
 def hand_columns(actuators: Sequence[str]) -> tuple[str, ...]:

@@ -176,8 +176,13 @@ def test_bad_inputs(dataset, tmp_path):
     ds, feats = dataset
     with pytest.raises(ConfigError, match=r"chunk_size 500 is longer than every episode"):
         train(ds, tmp_path / "a", feats, _cfg(chunk_size=500), train_config=TrainConfig(steps=1), progress=False)
+    no_force = tmp_path / "no_force"
+    shutil.copytree(ds, no_force)
+    info = json.loads((no_force / "meta/info.json").read_text())
+    del info["features"]["action.force_target"]
+    (no_force / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(ConfigError, match=r"action\.force_target"):
-        train(ds, tmp_path / "b", feats, _cfg(action_keys=("action", "action.force_target")),
+        train(no_force, tmp_path / "b", feats, _cfg(action_keys=("action", "action.force_target")),
               train_config=TrainConfig(steps=1), progress=False)
     no_touch = tmp_path / "no_touch"
     shutil.copytree(ds, no_touch)
@@ -333,30 +338,18 @@ def test_cls_readout_equals_a_full_encoder_layer():
 
 
 def test_position_plus_force_target_action_layout(dataset, tmp_path):
-    """Both action layouts: ("action",) and ("action", "action.force_target") with a (5,) N feature."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    """Both action layouts of the export: ``action`` (13 wide), and ``action`` followed by
+    ``action.force_target`` (a target normal force per pad, N): 18 wide."""
+    from dexvitac_lib.dataset_loader import read_frames
 
     ds, feats = dataset
-    forced = tmp_path / "forced"
-    shutil.copytree(ds, forced)
-    data = next((forced / "data").glob("chunk-*/file-*.parquet"))
-    t = pq.read_table(data)
-    force = np.random.default_rng(0).uniform(0, 4, (t.num_rows, 5)).astype(np.float32)
-    t = t.append_column("action.force_target", pa.FixedSizeListArray.from_arrays(pa.array(force.ravel()), 5))
-    pq.write_table(t, data)
-    info = json.loads((forced / "meta/info.json").read_text())
-    info["features"]["action.force_target"] = {"dtype": "float32", "shape": [5], "names": [f"f{i}" for i in range(5)]}
-    (forced / "meta/info.json").write_text(json.dumps(info))
-    stats = json.loads((forced / "meta/stats.json").read_text())
-    stats["action.force_target"] = {"mean": force.mean(0).tolist(), "std": force.std(0).tolist()}
-    (forced / "meta/stats.json").write_text(json.dumps(stats))
     cfg = _cfg("b2", action_keys=("action", "action.force_target"))
-    train(forced, tmp_path / "run", feats, cfg, train_config=TrainConfig(steps=2, batch_size=4, eval_every=2), progress=False)
+    train(ds, tmp_path / "run", feats, cfg, train_config=TrainConfig(steps=2, batch_size=4, eval_every=2), progress=False)
     policy = load_policy(tmp_path / "run/last")
     assert policy.cfg.action_dim == 18
-    np.testing.assert_allclose(policy.normalizer.action_mean[13:].numpy(), force.mean(0), rtol=1e-5)
-    table = FrameTable(forced, policy.cfg.action_keys)
+    frames = read_frames(ds)
+    table = FrameTable(ds, policy.cfg.action_keys)
     b = table.batch(np.array([3]), policy.cfg.chunk_size, feats)
-    np.testing.assert_array_equal(b["action"][0, 0, 13:].numpy(), force[3])
+    np.testing.assert_array_equal(b["action"][0, 0, :13].numpy(), frames["action"][3])
+    np.testing.assert_array_equal(b["action"][0, 0, 13:].numpy(), frames["action.force_target"][3])
     assert policy.select_action({k: b[k][0] for k in ("observation.state", "observation.tactile", VISUAL_FEATURES_KEY)}).shape == (1, 18)

@@ -44,8 +44,8 @@ Action layouts (``Box`` float32; names :data:`ACTION_NAMES`):
 * ``"position"`` (13,): flange position x, y, z (m) and quaternion qx, qy, qz, qw in the
   arm base frame, then the 6 hand actuators (rad) - the dataset's ``action`` feature.
 * ``"force_target"`` (18,): the same 13, then a target normal force per pad (N, thumb,
-  index, middle, ring, little; 0 = none) - the dataset's ``action.force_target`` feature
-  (``dataset_export.ACTION_LAYOUTS``, listed in meta/info.json): on a
+  index, middle, ring, little; 0 = none) - the dataset's ``action`` then ``action.force_target``
+  features (``features.ACTION_LAYOUTS``, listed in meta/info.json): on a
   pad in contact the hand's force loop holds it, and the arm's admittance holds their sum
   along the pads' normals.
 
