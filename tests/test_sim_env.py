@@ -9,6 +9,7 @@ import pytest
 
 from dexvitac_lib.dataset_export import VideoConfig, build_features
 from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.features import ACTION_LAYOUTS
 from dexvitac_lib.sim.env import EnvConfig, RobotEnv
 from dexvitac_lib.sim.tasks import TASKS
 
@@ -19,7 +20,7 @@ def test_observations_and_actions_match_the_dataset_features():
     env = RobotEnv(EnvConfig.from_episode(SAMPLE / "erasing_0001", max_duration_s=0.01))
     try:
         w, h = env.config.camera_size
-        feats = build_features(list(env.state_names), (h, w), VideoConfig())
+        feats = build_features(list(env.state_names), list(env.action_names), (h, w), VideoConfig())
         for key, space in env.observation_space.spaces.items():
             f = feats[key]
             assert list(space.shape) == f["shape"], key
@@ -43,8 +44,9 @@ def test_observations_and_actions_match_the_dataset_features():
     finally:
         env.close()
     ft = RobotEnv(EnvConfig(task="fruit", layout="force_target", camera_size=None))
-    assert list(ft.action_space.shape) == feats["action.force_target"]["shape"]
-    assert list(ft.action_names) == feats["action.force_target"]["names"]
+    layout = [n for k in ACTION_LAYOUTS["force_target"] for n in feats[k]["names"]]  # action, then the forces
+    assert list(ft.action_space.shape) == [len(layout)]
+    assert list(ft.action_names) == layout
     assert "observation.images.fisheye" not in ft.observation_space.spaces
     ft.close()
     with pytest.raises(ConfigError, match="layout"):
