@@ -28,7 +28,6 @@ import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 from ..errors import ConfigError
@@ -122,7 +121,8 @@ def stage_train(dataset: Path, out: Path, pre: dict[str, Path], cfg: Table1Confi
     """The four policies' checkpoints {variant: DIR/train_<variant>/best (or last)}."""
     from ..models.feature_cache import cached_visual_features
     from ..models.vision import build_visual_encoder
-    from ..train.train import TrainConfig, policy_config_from_args, train
+    from ..models.act.configuration import ACTConfig, paper_config, tiny_config
+    from ..train.train import TrainConfig, touch_config_of, train
 
     vision = pre["full"] / "vision"
     enc = build_visual_encoder("fisheye_cnn", vision)
@@ -132,10 +132,9 @@ def stage_train(dataset: Path, out: Path, pre: dict[str, Path], cfg: Table1Confi
         run = out / f"train_{v}"
         pretrained = pre[PRETRAINED[v]] / "best" if v in PRETRAINED else None
         if not _done(run / "last" / "policy.json"):
-            args = SimpleNamespace(size=cfg.size, policy=v, loss="mse", freeze_touch=False, tactile_tokens="one",
-                                   action_keys=["action"], chunk=None, no_ensemble=False, n_action_steps=1,
-                                   pretrained=pretrained)
-            pcfg = policy_config_from_args(args)
+            preset = {"default": ACTConfig, "paper": paper_config, "tiny": tiny_config}[cfg.size]
+            # a pretrained variant takes its encoder's architecture (b3's has no h_t branch)
+            pcfg = preset(variant=v, **({"touch": touch_config_of(pretrained)} if pretrained else {}))
             tcfg = TrainConfig(steps=cfg.train_steps, batch_size=cfg.batch_size, eval_every=cfg.train_steps)
             ckpt_meta = {"visual_features": enc.fingerprint, "visual_encoder": "fisheye_cnn"}
             train(dataset, run, visual, pcfg, train_config=tcfg, pretrained=pretrained, progress=progress,
