@@ -460,7 +460,10 @@ def evaluate(source: PolicySource, out_dir: str | Path, cfg: EvalConfig = EvalCo
                "command": command or " ".join(["python -m dexvitac_lib", *sys.argv[1:]]), "git_commit": git_commit(),
                "config": {"source": asdict(source), **asdict(cfg)}, "simulated": True,
                "wall_s": round(time.perf_counter() - wall0, 2)}
-    summary["config"]["source"]["policy"] = summary["policy"]
+    for key in ("policy", "demos", "dataset", "visual_weights"):  # no machine paths in the results
+        v = summary["config"]["source"][key]
+        if v is not None and (key != "policy" or not source.builtin):
+            summary["config"]["source"][key] = os.path.relpath(v, out)
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
     return summary
 
