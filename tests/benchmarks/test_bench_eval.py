@@ -35,11 +35,11 @@ class _Timer:
         fn = getattr(owner, name)
 
         def timed(*a, **kw):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             try:
                 return fn(*a, **kw)
             finally:
-                self.s[key] += time.perf_counter() - t0
+                self.s[key] += time.process_time() - t0
 
         setattr(owner, name, timed)
         return fn
@@ -69,6 +69,9 @@ class _TinyACT:
 
 def test_rollout_speed_and_time_shares(capsys):
     import pybullet
+    import torch
+
+    torch.set_num_threads(1)  # per core
 
     from dexvitac_lib.denoise import StreamingDenoiser
     from dexvitac_lib.eval.rollout import HoldPolicy, RolloutConfig, Trial, run_rollout
@@ -96,27 +99,31 @@ def test_rollout_speed_and_time_shares(capsys):
         for name, policy in (("hold", HoldPolicy()), ("act-tiny-b2", _TinyACT())):
             for task in TASKS:
                 timer.s.clear()
-                t0 = time.perf_counter()
-                rec = run_rollout(policy, Trial(0, task, 2_000_000 + len(rows)),
-                                  RolloutConfig(camera_size=CAMERA, max_duration_s=SIM_S))
-                wall = time.perf_counter() - t0
-                rows.append({"policy": name, "task": task, "wall_s": wall, "sim_s": rec["sim_s"],
-                             "policy_s": rec["policy_s"], **dict(timer.s)})
+                t0, c0 = time.perf_counter(), time.process_time()
+                timer.wrap(policy, "select_action", "inference")
+                try:
+                    rec = run_rollout(policy, Trial(0, task, 2_000_000 + len(rows)),
+                                      RolloutConfig(camera_size=CAMERA, max_duration_s=SIM_S))
+                finally:
+                    del policy.select_action  # the instance attribute; the class's method again
+                rows.append({"policy": name, "task": task, "wall_s": time.perf_counter() - t0,
+                             "cpu_s": time.process_time() - c0, "sim_s": rec["sim_s"], **dict(timer.s)})
     finally:
         for owner, attr, fn in originals:
             setattr(owner, attr, fn)
     with capsys.disabled():
-        print(f"\nclosed-loop rollouts, one process, camera {CAMERA[0]}x{CAMERA[1]}, {SIM_S:.1f} s each (+0.5 s tare):")
+        print(f"\nclosed-loop rollouts, one process (torch 1 thread), camera {CAMERA[0]}x{CAMERA[1]}, {SIM_S:.1f} s "
+              "each (+0.5 s tare); CPU time of this process (wall time on a shared machine in brackets):")
         for name in ("hold", "act-tiny-b2"):
             rs = [r for r in rows if r["policy"] == name]
-            wall = sum(r["wall_s"] for r in rs)
-            parts = {k: sum(r.get(k, 0.0) for r in rs) for k in ("physics", "tactile", "rendering")}
-            parts["policy"] = sum(r["policy_s"] for r in rs)
-            parts["other (IK, controllers, task stats, setup)"] = wall - sum(parts.values())
-            shares = ", ".join(f"{k} {100 * v / wall:.0f} %" for k, v in parts.items())
-            stepping = wall / sum(r["sim_s"] + 0.5 for r in rs)  # wall s per simulated s, setup included
+            cpu, wall = sum(r["cpu_s"] for r in rs), sum(r["wall_s"] for r in rs)
+            parts = {k: sum(r.get(k, 0.0) for r in rs) for k in ("physics", "tactile", "rendering", "inference")}
+            parts["policy inference"] = parts.pop("inference")
+            parts["other (IK, controllers, task stats, setup)"] = cpu - sum(parts.values())
+            shares = ", ".join(f"{k} {100 * v / cpu:.0f} %" for k, v in parts.items())
+            per_sim_s = cpu / sum(r["sim_s"] + 0.5 for r in rs)  # CPU s per simulated s, setup included
             full_s = float(np.mean([1.5 * TASKS[r["task"]].default_duration_s + 0.5 for r in rs]))
-            per_hour = 3600.0 / (stepping * full_s)
-            print(f"  {name:12s}: {wall / len(rs):.1f} s wall per rollout; {stepping:.1f} s wall per simulated s; "
-                  f"~{per_hour:.0f} full-length rollouts / hour / core; {shares}")
+            print(f"  {name:12s}: {cpu / len(rs):.1f} CPU s per rollout ({wall / len(rs):.1f} s wall); "
+                  f"{per_sim_s:.1f} CPU s per simulated s; ~{3600.0 / (per_sim_s * full_s):.0f} full-length "
+                  f"rollouts / hour / core; {shares}")
     assert all(r["sim_s"] == pytest.approx(SIM_S, abs=0.02) for r in rows)
