@@ -288,3 +288,44 @@ def test_a_checkpoint_for_another_robot_or_action_layout_is_refused_before_any_r
         evaluate(PolicySource(str(ckpt), dataset=str(ds)), tmp_path / "ev",
                  EvalConfig(tasks=("erasing",), trials=1, rollout=SHORT))
     assert not (tmp_path / "ev" / "trials.csv").exists()
+
+
+# ------------------------------------------------------------------ figures
+def test_fig7_table_is_the_session_index_throughput():
+    from dexvitac_lib.eval.figures import efficiency_table, fig7_efficiency
+    from dexvitac_lib.session import demos_per_hour, load_session
+
+    sess = load_session(SAMPLE)
+    table = efficiency_table(sess)
+    rates = demos_per_hour(sess)
+    assert list(table) == ["pipetting", "erasing", "insertion", "fruit", "all"]
+    durations = [r.duration_s for r in sess.episodes if r.task == "fruit"]
+    assert table["fruit"]["s_per_demo"] == pytest.approx(np.mean(durations))
+    assert table["fruit"]["demos_per_hour"] == pytest.approx(3600 / np.mean(durations))
+    assert table["all"]["demos_per_hour_with_resets"] == pytest.approx(rates["overall"])
+    assert len(fig7_efficiency(table).axes) == 2
+
+
+def test_fig9_flexion_and_the_tracker_error_model(tmp_path):
+    from dexvitac_lib.eval.occlusion import (SIGMA_OCCLUDED_M, SIGMA_VISIBLE_M, flexion, load_study, save_study,
+                                             tracker_standin)
+
+    a, b = np.zeros(3), np.array([0.03, 0.0, 0.0])
+    assert flexion(a, b, np.array([0.06, 0.0, 0.0])) == pytest.approx(0.0, abs=1e-7)
+    assert flexion(a, b, np.array([0.03, 0.02, 0.0])) == pytest.approx(np.pi / 2)
+    kp = np.zeros((6000, 5, 4, 3))
+    vis = np.zeros((6000, 5, 4), bool)
+    vis[:, :2] = True
+    err = tracker_standin(kp, vis, seed=1) - kp
+    assert err[:, :2].std() == pytest.approx(SIGMA_VISIBLE_M, rel=0.05)
+    assert err[:, 2:].std() > 1.2 * SIGMA_OCCLUDED_M  # jitter plus the step-like offsets
+    steps = np.abs(np.diff(err[:, 2:], axis=0))
+    assert (steps > 5 * SIGMA_OCCLUDED_M).any() and not (np.abs(np.diff(err[:, :2], axis=0)) > 10 * SIGMA_VISIBLE_M).any()
+    t = np.arange(10) / 60
+    fingers = {f: {"joint": f"{f}_pip", "truth": t, "glove": t + 0.01, "tracker": t + 0.1, "occluded": t > 0.05,
+                   "errors": {"glove": {"rms_deg": 0.6}, "tracker": {"rms_deg": 5.7}}} for f in ("index", "ring")}
+    save_study({"t_s": t, "episode": "fruit_x", "viewpoint": "fisheye", "occluded_share": {}, "fingers": fingers},
+               tmp_path)
+    back = load_study(tmp_path)
+    assert back["episode"] == "fruit_x" and np.allclose(back["fingers"]["ring"]["tracker"], t + 0.1)
+    assert back["fingers"]["index"]["occluded"].tolist() == (t > 0.05).tolist()
