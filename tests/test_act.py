@@ -257,6 +257,7 @@ OVERFIT_HAND_RAD = 0.03  # mean |error| of the hand actuators (their curves swin
 OVERFIT_POS_M = 0.002    # mean |error| of the end-effector position (curves swing +-0.05 m)
 
 
+@pytest.mark.slow
 def test_overfits_two_episodes(dataset, tmp_path):
     ds, feats = dataset
     cfg = _cfg("b2", lr=1e-3, chunk_size=10, dim_model=64, dim_feedforward=128)
@@ -281,6 +282,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_equal_one_process(dataset, tmp_path):
     ds, feats = dataset
     vis = tmp_path / "vis.safetensors"
@@ -307,3 +309,54 @@ def test_ddp_two_processes_equal_one_process(dataset, tmp_path):
             # every logit), so Adam turns float round-off into +-lr steps: compare q and v parts only
             x, y = torch.cat([x[:d], x[2 * d:]]), torch.cat([y[:d], y[2 * d:]])
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6, msg=f"parameter {k} differs between 1 and 2 processes")
+
+
+def test_cls_readout_equals_a_full_encoder_layer():
+    """The CVAE's last layer computed for CLS alone gives the CLS output of the full layer."""
+    from dexvitac_lib.models.act.modeling import ClsReadout, _encoder
+
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    full, cls = _encoder(cfg, 1).eval(), ClsReadout(cfg).eval()
+    layer = full.layers[0]
+    cls.norm1.load_state_dict(layer.norm1.state_dict())
+    cls.norm2.load_state_dict(layer.norm2.state_dict())
+    cls.attn.load_state_dict(layer.self_attn.state_dict())
+    cls.ff[0].load_state_dict(layer.linear1.state_dict())
+    cls.ff[3].load_state_dict(layer.linear2.state_dict())
+    cls.norm_out.load_state_dict(full.norm.state_dict())
+    x = torch.randn(3, 12, cfg.dim_model)
+    mask = torch.zeros(3, 12, dtype=torch.bool)
+    mask[1, 7:] = True
+    with torch.no_grad():
+        torch.testing.assert_close(cls(x, mask), full(x, src_key_padding_mask=mask)[:, 0], rtol=1e-5, atol=1e-5)
+
+
+def test_position_plus_force_target_action_layout(dataset, tmp_path):
+    """Both action layouts: ("action",) and ("action", "action.force_target") with a (5,) N feature."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    ds, feats = dataset
+    forced = tmp_path / "forced"
+    shutil.copytree(ds, forced)
+    data = next((forced / "data").glob("chunk-*/file-*.parquet"))
+    t = pq.read_table(data)
+    force = np.random.default_rng(0).uniform(0, 4, (t.num_rows, 5)).astype(np.float32)
+    t = t.append_column("action.force_target", pa.FixedSizeListArray.from_arrays(pa.array(force.ravel()), 5))
+    pq.write_table(t, data)
+    info = json.loads((forced / "meta/info.json").read_text())
+    info["features"]["action.force_target"] = {"dtype": "float32", "shape": [5], "names": [f"f{i}" for i in range(5)]}
+    (forced / "meta/info.json").write_text(json.dumps(info))
+    stats = json.loads((forced / "meta/stats.json").read_text())
+    stats["action.force_target"] = {"mean": force.mean(0).tolist(), "std": force.std(0).tolist()}
+    (forced / "meta/stats.json").write_text(json.dumps(stats))
+    cfg = _cfg("b2", action_keys=("action", "action.force_target"))
+    train(forced, tmp_path / "run", feats, cfg, train_config=TrainConfig(steps=2, batch_size=4, eval_every=2), progress=False)
+    policy = load_policy(tmp_path / "run/last")
+    assert policy.cfg.action_dim == 18
+    np.testing.assert_allclose(policy.normalizer.action_mean[13:].numpy(), force.mean(0), rtol=1e-5)
+    table = FrameTable(forced, policy.cfg.action_keys)
+    b = table.batch(np.array([3]), policy.cfg.chunk_size, feats)
+    np.testing.assert_array_equal(b["action"][0, 0, 13:].numpy(), force[3])
+    assert policy.select_action({k: b[k][0] for k in ("observation.state", "observation.tactile", VISUAL_FEATURES_KEY)}).shape == (1, 18)
