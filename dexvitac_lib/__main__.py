@@ -302,6 +302,27 @@ def _pretrain(sub: argparse._SubParsersAction) -> Runner:
     return run
 
 
+@subcommand
+def _eval_representation(sub: argparse._SubParsersAction) -> Runner:
+    p = sub.add_parser("eval-representation", help="held-out representation metrics of pretrained touch encoders")
+    p.add_argument("dataset", type=Path, help="the export the runs were trained on")
+    p.add_argument("--runs", nargs="+", required=True, metavar="NAME=DIR", help="pretraining runs, e.g. full=out/full")
+    p.add_argument("--out", type=Path, required=True, help="folder for representation.json + representation.png")
+    p.add_argument("--cache-dir", type=Path, default=None, help="visual feature cache folder (default DATASET/cache)")
+
+    def run(args: argparse.Namespace) -> int:
+        from .eval.representation import evaluate_encoders, summary_table
+
+        runs = dict(r.split("=", 1) for r in args.runs)
+        report = evaluate_encoders(args.dataset, runs, args.out, cache_dir=args.cache_dir)
+        for row in summary_table(report):
+            print(json.dumps(row))
+        return 0
+
+    p.set_defaults(run=run)
+    return run
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m dexvitac_lib", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

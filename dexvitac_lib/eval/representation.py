@@ -13,7 +13,8 @@ Metrics:
   in frames), averaged over episodes. In the model's shared space (``native``), and, for every
   encoder including raw touch, after a ridge map z_x -> z_v fitted on training frames (``ridge``).
 - linear probes from the frozen z_x, fitted on training-episode frames, scored on held-out ones:
-  per-finger contact AUC (logistic regression; contact = pad force > ``CONTACT_N``), total normal
+  per-finger contact AUC (logistic regression; contact = pad force > ``CONTACT_N``; a finger with
+  fewer than ``MIN_PROBE_CLASS`` training contacts gets none), total normal
   force R² (ridge); and one hidden quantity per task from the simulator's sidecar
   ``sim_episode.json`` (pipetting: bulb stiffness N/m; erasing: board height m; fruit: stiffness
   N/m of the fruit being handled, and its firm/medium/soft class): these are constant over an
@@ -35,6 +36,7 @@ from ..errors import ConfigError
 from ..models.contrastive import info_nce
 
 CONTACT_N = 0.2  # N per pad: above the denoised noise floor (denoising zeroes sub-threshold taxels)
+MIN_PROBE_CLASS = 10  # training frames of each class a contact probe needs
 FRUIT_CLASSES = (2000.0, 3000.0)  # N/m: fruit stiffness 4000 - 3000 * softness, softness ~ U(0, 1): tertiles
 HIDDEN = {"pipetting": ("stiffness_n_m", "bulb stiffness, N/m"), "erasing": ("board_height_m", "board height, m"),
           "fruit": ("stiffness_n_m", "held fruit stiffness, N/m")}
@@ -73,9 +75,10 @@ def _cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _topk(sim: np.ndarray, ks=(1, 5)) -> dict[str, float]:
-    """Fraction of rows whose own column is among the k most similar."""
+    """Fraction of rows whose own column is among the k most similar; ties count against
+    (frames without contact share one touch embedding: a tie must not pass as a hit)."""
     own = np.diag(sim)[:, None]
-    rank = (sim > own).sum(1)
+    rank = (sim >= own).sum(1) - 1
     return {f"top{k}": float((rank < k).mean()) for k in ks}
 
 
@@ -117,7 +120,8 @@ def heldout_infonce(z_v, z_x, rows: np.ndarray, episode: np.ndarray, tau: float,
 
 
 def _standardize(train: np.ndarray, *others: np.ndarray):
-    mu, sd = train.mean(0), train.std(0) + 1e-6
+    mu, sd = train.mean(0), train.std(0)
+    sd = np.where(sd < 1e-6, 1.0, sd)  # a taxel never pressed in training must not blow up when pressed later
     return [(a - mu) / sd for a in (train, *others)]
 
 
@@ -181,10 +185,11 @@ def probes(feats_tr: np.ndarray, feats_va: np.ndarray, force_tr: np.ndarray, for
     force_*: (n, 5) per-pad total force, N.
     """
     xtr, xva = _standardize(feats_tr, feats_va)
-    out: dict[str, Any] = {"contact_auc": []}
+    out: dict[str, Any] = {"contact_auc": [], "contact_train_frames": []}
     for f in range(force_tr.shape[1]):
         ytr, yva = force_tr[:, f] > CONTACT_N, force_va[:, f] > CONTACT_N
-        if ytr.all() or not ytr.any():
+        out["contact_train_frames"].append(int(ytr.sum()))
+        if min(ytr.sum(), (~ytr).sum()) < MIN_PROBE_CLASS:   # too few contacts to fit a probe on
             out["contact_auc"].append(None)
             continue
         w, b = logistic_fit(xtr, ytr)
