@@ -460,12 +460,16 @@ def policy_config_from_args(args) -> ACTConfig:
         kw["chunk_size"] = args.chunk
     if args.no_ensemble:
         kw.update(temporal_ensemble_coeff=None, n_action_steps=args.n_action_steps)
-    base = preset(**kw)
+    # the preset's sizes first (as b2, whose touch encoder is unconstrained), then the variant
+    # with its touch encoder: the pretrained one's config, or for b3 one without kinematics
+    probe = preset(**{**kw, "variant": "b2"})
     if args.pretrained is not None:
-        base = base.replace(touch=touch_config_of(args.pretrained))
+        touch = touch_config_of(args.pretrained)
     elif args.policy == "b3":
-        base = base.replace(touch=type(base.touch).from_dict({**base.touch.to_dict(), "use_kinematics": False}))
-    return base
+        touch = type(probe.touch).from_dict({**probe.touch.to_dict(), "use_kinematics": False})
+    else:
+        touch = probe.touch
+    return probe.replace(variant=args.policy, touch=touch)
 
 
 def run_cli(args) -> int:
