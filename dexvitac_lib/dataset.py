@@ -7,13 +7,16 @@ Two modules, one concern each; this one gathers their public API:
 * :mod:`dexvitac_lib.dataset_loader` - a torch Dataset over that folder giving the
   observation at t, the action chunk t..t+H-1 and its padding mask
   (:class:`ChunkDataset`, :class:`LoaderConfig`, :func:`split_episodes`,
-  :class:`FeatureCache`).
+  :class:`FeatureCache`);
+* :mod:`dexvitac_lib.dataset_normalize` - the policy's pre/post-processing from
+  ``meta/stats.json`` (:class:`Normalizer`).
 """
 from __future__ import annotations
 
 from .dataset_export import VideoConfig, check_complete, export_lerobot, processed_layout
 from .dataset_loader import (ChunkDataset, FeatureCache, LoaderConfig, read_episodes, read_frames, read_info,
                              read_stats, split_episodes)
+from .dataset_normalize import Normalizer
 
-__all__ = ["ChunkDataset", "FeatureCache", "LoaderConfig", "VideoConfig", "check_complete", "export_lerobot",
+__all__ = ["ChunkDataset", "FeatureCache", "LoaderConfig", "Normalizer", "VideoConfig", "check_complete", "export_lerobot",
            "processed_layout", "read_episodes", "read_frames", "read_info", "read_stats", "split_episodes"]
