@@ -43,6 +43,11 @@ p95, paper -> offset (pooled): camera 60 -> 15 ms (mean 42 -> 4.7 ms), glove 17 
 calibrated ``SyncConfig.latency_ns`` is the remedy), pose 5 -> 5 ms; see
 :func:`evaluate_methods` and tests/test_sync.py.
 
+A rig calibration (:mod:`.calibration`, ``align --calibration rig_calibration.json``)
+measures the latencies once per rig from a calibration routine; they go into
+``SyncConfig.latency_ns``: ``paper`` then applies its rule to the host stamps minus the
+latencies, ``offset`` uses them instead of the cross-correlation estimates.
+
 Both are vectorised (``numpy.searchsorted``; no Python loop per sample).
 
 Entry points: :func:`align` (``align_paper`` / ``align_offset``) on an in-memory
@@ -750,7 +755,8 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, int] | None = None
-    if method == "offset" and pool and config.estimate_latency:
+    to_estimate = [p for p in config.latency_pairs if p[0] not in config.latency_ns]
+    if method == "offset" and pool and config.estimate_latency and to_estimate:
         est = map_episodes(_latency_job, [(r.episode_id, str(sess.episode_dir(r)), config) for r in sess.episodes],
                         workers, "latency", progress)
         pooled = pool_latencies([e.get("latency", {}) for e in est], config.latency_pairs)
