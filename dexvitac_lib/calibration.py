@@ -1,5 +1,5 @@
 """Rig latency calibration: each stream's latency relative to the tactile clock, from a
-calibration recording (``collect --task calibration``: fingertip taps, then wrist stops).
+calibration recording (``collect --task calibration``: wrist stops and fingertip taps).
 
 Device latencies (transport + driver + callback) are constants of a rig, so they are
 measured once per rig and session from sharp events every stream sees at the same true
@@ -7,11 +7,12 @@ instant, and subtracted at alignment (``align SESSION --calibration FILE``).
 
 Events (one per landing of the hand on the table, found from the tactile stream):
 
-* **tactile onset** - the total pad force rises above ``onset_n`` after a quiet spell.
-  A tactile frame is the mean of the 1 kHz board samples since the previous frame, so
-  the running sum of (frame force x samples in the frame x 1 ms) is the exact integral
-  of the force at the frame stamps; its knee (slope baseline -> baseline + load) is the
-  landing instant, to well below a frame.
+* **tactile onset** - the total pad force rises by ``onset_n`` after a quiet spell. A
+  tactile frame is the mean of the board's 1 kHz samples since the previous frame, so
+  the landing instant within a frame follows from the frame means around it and a model
+  of the pads' loading (:func:`onset_fits`; for a tap, the tapping pad's own force),
+  whose shape is shared by all landings of a kind. This is the weakest link: a few ms
+  per landing.
 * **glove** (a tap) - the tapping finger's knuckle flexion (MCP stretch) rises at a
   steady rate and stops when the table stops the fingertip: the knee of the angle.
 * **pose** (a wrist stop) - the T265 position along its motion moves steadily and stops
@@ -19,12 +20,13 @@ Events (one per landing of the hand on the table, found from the tactile stream)
 * **camera** (a wrist stop) - the wrist camera's image stops moving: the knee of the
   accumulated image motion (:func:`image_motion`, mean optical flow), position-like.
 
-Each knee is a continuous two-slope least-squares fit (:func:`fit_knee`) on the
-de-jittered host stamps (``sync.fit_clock``: a line through host vs device stamps), in
-a short window around a coarse detection. Per event and stream the lag of the knee
-behind the tactile knee is one latency sample; the stream's latency is their median
-(robust to a missed or doubled event) and its confidence interval a bootstrap over the
-events. Clock drift of every device against the host comes from the same clock lines.
+Each knee is a least-squares fit of steady motion that stops (settling over a few ms,
+:func:`fit_knee`) on the de-jittered host stamps (``sync.fit_clock``: a line through
+host vs device stamps), in a short window around a coarse detection (:func:`stop_knee`).
+Per event and stream the lag of the knee behind the tactile onset is one latency
+sample; the stream's latency is their median (robust to a missed or doubled event) and
+its confidence interval a bootstrap over the events. Clock drift of every device
+against the host comes from the host-vs-device clock lines (:func:`drift_ppm`).
 
 The estimate is refused (:class:`CalibrationError`, naming the stream and the reason)
 when a stream has fewer than ``min_events`` usable events or its interval is wider than
@@ -367,8 +369,7 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
         if k < 3 or k + 4 > total.size or np.any(np.diff(seq[k - 3:k + 4]) != 1):
             reasons.append(f"landing at {around / 1e3:.2f} s: a tactile frame is lost next to it")
             continue
-        fits = onset_fits(t_tac, n_samp, total, k)
-        if fits is None:
+        if k < 3 or k + 6 > total.size:
             continue
         finger = FINGERS[int(np.argmax(per_finger[k:k + 3].mean(axis=0) - per_finger[k - 3:k].mean(axis=0)))]
         kind = "tap"
@@ -393,6 +394,11 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
                 tau = stop_knee(cam_motion[0], cam_motion[1], around, cfg)
                 if tau is not None:
                     knees["camera"] = tau
+        # a tap loads one pad: its own force is the cleaner onset signal (a fifth of the noise)
+        signal = per_finger[:, FINGERS.index(finger)] if kind == "tap" else total
+        fits = onset_fits(t_tac, n_samp, signal, k)
+        if fits is None:
+            continue
         events.append(Event(kind, finger, knees))
         onset_by_event.append(fits)
     # the pads' loading shape is shared by all landings of a kind: pick it by the summed residual
