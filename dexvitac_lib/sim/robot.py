@@ -4,7 +4,7 @@ below the wrist, in the same task scenes as the human rig.
 
 - Arm: loaded with a fixed base at :data:`ARM_BASE_POSE` (on the table, behind the task
   area), its revolute joints position-controlled with torque limits (4x the URDF efforts:
-  a stiff industrial servo).
+  a stiff industrial servo), optionally compliant through the admittance below.
   Panda's own gripper links stay in the URDF but are hidden and never collide.
 - Hand: :class:`~dexvitac_lib.retarget.handmodel.SimHand` with a free base held on the
   flange by a fixed constraint (``RobotConfig.mount_pos/quat``). Its couplings are gear
@@ -24,6 +24,18 @@ below the wrist, in the same task scenes as the human rig.
   hand's actuators (6 for the Inspire hand); :meth:`RobotPlatform.act` solves the arm IK
   in a kinematic shadow copy of the arm, :meth:`RobotPlatform.act_joints` takes joint
   angles directly (open-loop replay of the retarget stage's ``arm_j*`` columns).
+- Low-level control (:meth:`RobotPlatform.control_step`, one 1 kHz physics step; the
+  environment ``sim.env.RobotEnv`` drives it):
+  * the hand's force-limited position servo (:class:`HandServoConfig`): each actuator's
+    drive saturates at its RH56 force threshold (``FORCE_SET`` 0..1000 units,
+    :data:`NEWTONS_PER_FORCE_UNIT`), reports ``FORCE_ACT`` readings
+    (:meth:`RobotPlatform.hand_force_readings`), and yields with a finger compliance;
+    with per-pad force targets, an FTF-style integral loop holds them on contact (1 kHz);
+  * the arm's Cartesian admittance (:class:`AdmittanceConfig`, 250 Hz) on a wrist F/T
+    model (:meth:`RobotPlatform.contact_force`), mapped to joints by the flange Jacobian.
+  Measured (tests/test_sim_robot_control.py): a finger closing on a rigid block stays
+  within 15 % of its threshold (20 ms low-passed; the stiff servo reaches 2-3x); a press
+  2.5 cm +- 1.5 cm past contact holds 1-9 N on the compliant arm, > 9 N on the stiff one.
 
 Frames: ``world`` = the task scene (table top at z = 0); the arm base frame is
 ``ARM_BASE_POSE[arm]`` in it. Units m, rad, N; quaternions xyzw.
