@@ -67,3 +67,14 @@ def test_a_do_nothing_policy_fails(task):
         assert steps == 60 and not info["success"], info["reason"]
     finally:
         env.close()
+
+
+def test_gymnasium_env_checker_passes():
+    """gymnasium's own API check, including that reset(seed=s) twice gives the same observation."""
+    from gymnasium.utils.env_checker import check_env
+
+    env = RobotEnv(EnvConfig(task="insertion", camera_size=None, max_duration_s=0.1))
+    try:
+        check_env(env, skip_render_check=True)
+    finally:
+        env.close()
