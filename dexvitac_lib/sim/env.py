@@ -55,6 +55,11 @@ attributes, e.g. ``peak_n``, ``coverage``), ``pad_force_n`` (5,) true pad forces
 ``hand_force_units`` the hand's force readings (0..1000), ``ik_err_mm``, ``arm_offset_m``
 (the admittance offset, (3,) m, world). ``terminated`` is never set (a task is judged at
 the end); ``truncated`` once ``max_duration_s`` have passed.
+
+Speed (CPU, one thread): a reset takes ~5-8 s (scene, hand URDF, tare); stepping runs at
+~0.1-0.2x real time on this project's shared 2-core machine (erasing_0001: 13.3 s
+simulated in 63-120 s wall, camera off), dominated by the 150-iteration solver and the
+pads' taxel model at 1 kHz.
 """
 from __future__ import annotations
 
