@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gymnasium import spaces
 
 from dexvitac_lib.dataset_export import VideoConfig, build_features
 from dexvitac_lib.errors import ConfigError

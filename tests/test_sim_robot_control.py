@@ -94,7 +94,7 @@ def press_board(admittance, board_offset_m: float, tmp_path) -> tuple[float, flo
 def test_admittance_keeps_a_press_in_band_on_boards_of_different_heights(tmp_path):
     held = {}
     for offset in (-0.015, 0.0, 0.015):  # 10, 25 and 40 mm past first contact
-        held[offset], peak = press_board(AdmittanceConfig(), offset, tmp_path)
+        held[offset], _ = press_board(AdmittanceConfig(), offset, tmp_path)
         assert BAND_N[0] <= held[offset] <= BAND_N[1], (offset, held)
     stiff, _ = press_board(None, 0.015, tmp_path)  # the stiff arm on the highest board
     assert stiff > BAND_N[1], stiff

@@ -65,7 +65,7 @@ from __future__ import annotations
 
 import json
 import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -290,7 +290,6 @@ class RobotEnv(gym.Env):
                               f"got {q.shape} and {hand.shape}")
         plat.reset(q, hand)
         self._q_cmd, self._a_cmd = plat.arm_angles(), hand.copy()
-        self._f_cmd = np.zeros(len(FINGERS))
         self._ik_err_mm = 0.0
         self._denoiser = StreamingDenoiser(cfg.denoise)
         self._seq = None
@@ -350,7 +349,7 @@ class RobotEnv(gym.Env):
         the newest denoised frame once the denoiser delivers one, else None."""
         plat = self.platform
         period = 1.0 / 60.0
-        k, out = 0, None
+        k = 0
         while True:
             k += 1
             w = min(1.0, k * self._dt / period)

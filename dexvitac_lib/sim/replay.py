@@ -181,7 +181,7 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
                                  camera_size=None if camera is None else tuple(camera), **(controllers or {}))
     env = RobotEnv(cfg)
     try:
-        _, info0 = env.reset(options={"q_arm": arm[0], "hand": hand[0]})
+        env.reset(options={"q_arm": arm[0], "hand": hand[0]})
         if arm.shape[1] != env._n_arm or hand.shape[1] != len(env.actuators):
             raise RecordingError(f, f"trajectory has {arm.shape[1]} arm / {hand.shape[1]} hand columns; "
                                     f"robot {robot} has {env._n_arm} / {len(env.actuators)}")
