@@ -18,6 +18,29 @@ low-level mechanisms (force-limited hand servo, arm admittance) for the ablation
 
 Time: replay time 0 is the first anchor; the human episode started ~one tactile frame
 (17 ms) before it.
+
+Measured (``data/replay/replay_ablation.json``, the ``replay`` CLI; robot successes of
+the human's successful demonstrations, inspire_xarm6):
+
+======================  =========  =======  =========  =====
+variant (layout)        pipetting  erasing  insertion  fruit
+======================  =========  =======  =========  =====
+stiff (position)        0/5        0/1      0/5        0/5
+force_limit             0/1        1/1      0/1        0/1
+admittance              0/1        0/1      0/1        0/1
+force_limit+admittance  0/5        1/1      0/5        0/5
+force_target            0/1        0/1      0/1        0/1
+======================  =========  =======  =========  =====
+
+(the _0001 episode of each task under every variant, the other 12 human successes of
+data/sample under stiff and force_limit+admittance.) Failure modes: pipetting - the
+robot's pads never touch the bulb (0.00 N); insertion - the marker tilts 63-90 deg;
+fruit - crushed through the palm and bare links on the stiff or only force-limited
+platform (10-26 N), not crushed but not grasped (0 of 3 in the basket) with admittance;
+erasing - pressed too hard on the stiff platform (6 s above the band, 17.7 N), erased
+with the force limit (peak 5.1 N) or force limit + admittance (2.3 N). The robot's pads
+carry almost none of the load: bare finger links do (the retargeting's pad placement,
+not addressed here).
 """
 from __future__ import annotations
 
