@@ -25,20 +25,22 @@ the human's successful demonstrations, inspire_xarm6):
 ======================  =========  =======  =========  =====
 variant (layout)        pipetting  erasing  insertion  fruit
 ======================  =========  =======  =========  =====
-stiff (position)        0/5        0/1      0/5        0/5
+stiff (position)        0/5        0/3      0/5        0/5
 force_limit             0/1        1/1      0/1        0/1
 admittance              0/1        0/1      0/1        0/1
-force_limit+admittance  0/5        1/1      0/5        0/5
+force_limit+admittance  0/5        1/3      0/5        0/5
 force_target            0/1        0/1      0/1        0/1
 ======================  =========  =======  =========  =====
 
-(the _0001 episode of each task under every variant, the other 12 human successes of
-data/sample under stiff and force_limit+admittance.) Failure modes: pipetting - the
+(the _0001 episode of each task under every variant; the other 12 human successes of
+data/sample, and 2 erasing episodes re-recorded with current code (seed 2026), under
+stiff and force_limit+admittance; data/sample holds only one erasing success.) Failure modes: pipetting - the
 robot's pads never touch the bulb (0.00 N); insertion - the marker tilts 63-90 deg;
 fruit - crushed through the palm and bare links on the stiff or only force-limited
 platform (10-26 N), not crushed but not grasped (0 of 3 in the basket) with admittance;
-erasing - pressed too hard on the stiff platform (6 s above the band, 17.7 N), erased
-with the force limit (peak 5.1 N) or force limit + admittance (2.3 N). The robot's pads
+erasing - pressed too hard on the stiff platform (1-12 s above the band, 16-228 N); with
+the force limit (peak 5.1 N) or force limit + admittance (2.3 N) data/sample's episode
+is erased, the two re-recorded ones are under-pressed (coverage 0 % and 8 %). The robot's pads
 carry almost none of the load: bare finger links do (the retargeting's pad placement,
 not addressed here).
 """
