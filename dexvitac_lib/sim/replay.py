@@ -18,6 +18,31 @@ low-level mechanisms (force-limited hand servo, arm admittance) for the ablation
 
 Time: replay time 0 is the first anchor; the human episode started ~one tactile frame
 (17 ms) before it.
+
+Measured (``data/replay/replay_ablation.json``, the ``replay`` CLI; robot successes of
+the human's successful demonstrations, inspire_xarm6):
+
+======================  =========  =======  =========  =====
+variant (layout)        pipetting  erasing  insertion  fruit
+======================  =========  =======  =========  =====
+stiff (position)        0/5        0/3      0/5        0/5
+force_limit             0/1        1/1      0/1        0/1
+admittance              0/1        0/1      0/1        0/1
+force_limit+admittance  0/5        1/3      0/5        0/5
+force_target            0/1        0/1      0/1        0/1
+======================  =========  =======  =========  =====
+
+(the _0001 episode of each task under every variant; the other 12 human successes of
+data/sample, and 2 erasing episodes re-recorded with current code (seed 2026), under
+stiff and force_limit+admittance; data/sample holds only one erasing success.) Failure modes: pipetting - the
+robot's pads never touch the bulb (0.00 N); insertion - the marker tilts 63-90 deg;
+fruit - crushed through the palm and bare links on the stiff or only force-limited
+platform (10-26 N), not crushed but not grasped (0 of 3 in the basket) with admittance;
+erasing - pressed too hard on the stiff platform (1-12 s above the band, 16-228 N); with
+the force limit (peak 5.1 N) or force limit + admittance (2.3 N) data/sample's episode
+is erased, the two re-recorded ones are under-pressed (coverage 0 % and 8 %). The robot's pads
+carry almost none of the load: bare finger links do (the retargeting's pad placement,
+not addressed here).
 """
 from __future__ import annotations
 
@@ -181,7 +206,7 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
                                  camera_size=None if camera is None else tuple(camera), **(controllers or {}))
     env = RobotEnv(cfg)
     try:
-        _, info0 = env.reset(options={"q_arm": arm[0], "hand": hand[0]})
+        env.reset(options={"q_arm": arm[0], "hand": hand[0]})
         if arm.shape[1] != env._n_arm or hand.shape[1] != len(env.actuators):
             raise RecordingError(f, f"trajectory has {arm.shape[1]} arm / {hand.shape[1]} hand columns; "
                                     f"robot {robot} has {env._n_arm} / {len(env.actuators)}")
