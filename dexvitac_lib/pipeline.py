@@ -135,7 +135,7 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
 
     cfg = config or ProcessConfig(robot=robot)
     session_dir, out = Path(session_dir), Path(out_dir)
-    check_disjoint([session_dir], out)
+    check_disjoint([session_dir], out, input_what="session")
     sess = load_session(session_dir)  # a clear error before anything is written
     if not sess.episodes:
         raise RecordingError(session_dir, "no valid episode in session.json: "

@@ -33,16 +33,17 @@ def _inside(child: Path, parent: Path) -> bool:
     return child == parent or parent in child.parents
 
 
-def check_disjoint(inputs: list[str | Path], out: str | Path, what: str = "output folder") -> None:
+def check_disjoint(inputs: list[str | Path], out: str | Path, what: str = "output folder",
+                   input_what: str = "input") -> None:
     """Raise ConfigError when ``out`` is an input, lies inside one or contains one
     (paths resolved, symlinks followed)."""
     o = Path(out).resolve()
     for inp in inputs:
         i = Path(inp).resolve()
         if _inside(o, i):
-            raise ConfigError(f"{what} {out} lies inside the input {inp} (resolved: {o} in {i}): choose another place")
+            raise ConfigError(f"{what} {out} lies inside the {input_what} {inp} (resolved: {o} in {i}): choose another place")
         if _inside(i, o):
-            raise ConfigError(f"the input {inp} lies inside the {what} {out} (resolved: {i} in {o}); "
+            raise ConfigError(f"the {input_what} {inp} lies inside the {what} {out} (resolved: {i} in {o}); "
                               "a rerun could delete it: choose another place")
 
 

@@ -355,8 +355,8 @@ def _fs(rng, bag, ctx):
 
 
 # ----------------------------------------------------------------------------- classification
-class _Hang(Exception):
-    pass
+class _Hang(BaseException):
+    """The case's alarm; a BaseException, so no ``except Exception`` in the reader swallows it."""
 
 
 def _alarm(signum, frame):

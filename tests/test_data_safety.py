@@ -87,7 +87,7 @@ def test_process_resolves_symlinks_before_comparing(tmp_path):
     (tmp_path / "link").symlink_to(tmp_path / "parent", target_is_directory=True)
     with pytest.raises(ConfigError, match="lies inside"):
         process(session, tmp_path / "link", progress=False)
-    with pytest.raises(ConfigError, match="lies inside the input"):
+    with pytest.raises(ConfigError, match="lies inside the session"):
         process(tmp_path / "link" / "aligned", session / "out", progress=False)
     assert (session / EPISODE / f"{EPISODE}.mcap").is_file()
 
@@ -288,8 +288,12 @@ def test_align_reports_refused_entries_beside_the_others(tmp_path):
 
 
 # =============================================================== 3. file-system oddities
+class _Hang(BaseException):
+    """Raised by the alarm; a BaseException, so no ``except Exception`` in the reader swallows it."""
+
+
 def _alarm(signum, frame):
-    raise TimeoutError("hang")
+    raise _Hang()
 
 
 @pytest.mark.parametrize("kind", ["directory", "dangling_symlink", "fifo", "device", "zero_length", "sparse_huge"])

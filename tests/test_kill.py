@@ -19,7 +19,8 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    """A 2-episode synthetic session and a clean run of it: (session, dataset files, wall s)."""
+    """A 2-episode synthetic session and a clean run of it: (session, dataset files, wall s).
+    Every run goes beside the clean one (the dataset records the session's relative path)."""
     root = tmp_path_factory.mktemp("kill")
     session = make_session(root / "session", episodes=2, duration_s=1.5)
     t0 = time.monotonic()
@@ -28,27 +29,28 @@ def tiny(tmp_path_factory):
     return session, dataset_files(root / "clean"), time.monotonic() - t0
 
 
-def test_a_second_concurrent_run_is_refused_clearly(tiny, tmp_path):
+def test_a_second_concurrent_run_is_refused_clearly(tiny):
     session, clean, _ = tiny
-    first = subprocess.Popen(process_cmd(session, tmp_path / "out"), stdout=subprocess.DEVNULL,
+    out = session.parent / "concurrent"
+    first = subprocess.Popen(process_cmd(session, out), stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL, env=env())
     try:
         deadline = time.monotonic() + 60
-        while not (tmp_path / "out" / ".dexvitac.lock").exists() and time.monotonic() < deadline:
+        while not (out / ".dexvitac.lock").exists() and time.monotonic() < deadline:
             time.sleep(0.05)
-        second = run_process(session, tmp_path / "out")
+        second = run_process(session, out)
         assert second.returncode == 2
         assert f"in use by another 'process' run (pid {first.pid}" in second.stderr
         assert "Traceback" not in second.stderr
         assert first.wait(timeout=600) == 0
     finally:
         first.kill()
-    assert dataset_files(tmp_path / "out") == clean and leftovers(tmp_path / "out") == []
+    assert dataset_files(out) == clean and leftovers(out) == []
 
 
-def test_kill_9_then_rerun_gives_the_same_dataset(tiny, tmp_path):
+def test_kill_9_then_rerun_gives_the_same_dataset(tiny):
     session, clean, wall_s = tiny
-    r = kill_and_rerun(session, tmp_path / "out", delay_s=0.6 * wall_s)  # in the later stages
+    r = kill_and_rerun(session, session.parent / "killed", delay_s=0.6 * wall_s)  # in the later stages
     assert r.orphans == []
     assert r.rerun.returncode == 0, r.rerun.stderr[-2000:]
     assert r.files == clean
