@@ -56,6 +56,7 @@ import numpy as np
 
 from .errors import ConfigError, RecordingError
 from .parallel import map_episodes
+from .safety import check_disjoint
 from .streams import NEWTONS_PER_COUNT, TACTILE_FRAME_HZ, TACTILE_SHAPE
 
 DENOISED_FILE = "denoised.npz"
@@ -381,6 +382,7 @@ def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: Deno
     writes it as ``out_root/denoise_report.json``.
     """
     root, out = Path(aligned_root), Path(out_root)
+    check_disjoint([root], out, input_what="aligned folder")  # never write into what is read
     dirs = sorted(p.parent for p in root.glob("*/aligned.parquet"))
     jobs = [(d.name, str(d), str(out / d.name), config, variant) for d in dirs]
     results = map_episodes(_job, jobs, workers, "denoise", progress)

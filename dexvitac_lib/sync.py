@@ -72,6 +72,7 @@ import pandas as pd
 from .errors import ConfigError, RecordingError
 from .parallel import map_episodes
 from .quality import estimated_drops
+from .safety import check_disjoint
 from .streams import ERGONOMICS, STREAMS, TACTILE_FRAME_HZ, Episode
 
 ANCHOR = "tactile"
@@ -738,6 +739,7 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     config = config or SyncConfig()
     sess = session_mod.load_session(session_dir)
     out = Path(out_dir)
+    check_disjoint([sess.root], out, input_what="session")  # never write into the recording
     out.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, int] | None = None
     if method == "offset" and pool and config.estimate_latency:

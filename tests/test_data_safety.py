@@ -514,3 +514,19 @@ def test_a_chunk_without_crc_among_checked_ones_is_named(tmp_path, baseline):
     ep = bag.read_episode(b)
     assert _same(ep, baseline)
     assert any("carry no CRC" in m for m in ep.metadata["index_mismatch"])
+
+
+def test_no_stage_writes_into_what_it_reads(tmp_path):
+    from dexvitac_lib.denoise import denoise_aligned
+    from dexvitac_lib.retarget.stage import retarget_session
+    from dexvitac_lib.sync import align_session
+
+    session = _session(tmp_path / "session")
+    before = _tree(session)
+    with pytest.raises(ConfigError, match="lies inside the session"):
+        align_session(session, session / "aligned", workers=1, progress=False)
+    with pytest.raises(ConfigError, match="lies inside the aligned folder"):
+        denoise_aligned(session, session / "denoised", workers=1, progress=False)
+    with pytest.raises(ConfigError, match="lies inside the input"):
+        retarget_session(tmp_path / "aligned", session, "inspire_xarm6", session / EPISODE)
+    assert _tree(session) == before

@@ -54,6 +54,7 @@ from dexvitac_lib.retarget.arm import ArmIK, incremental_ee_poses
 from dexvitac_lib.retarget.human import f_h, frozen_frames
 from dexvitac_lib.retarget.ik import HUMAN_TO_ROBOT_R, HandRetargeter, IKConfig, human_to_robot_targets
 from dexvitac_lib.retarget.robots import RobotConfig, get_robot
+from dexvitac_lib.safety import check_disjoint
 from dexvitac_lib.sim.human_hand import HandParams
 from dexvitac_lib.sim.sensors import GloveCalibration
 
@@ -509,6 +510,7 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
     if isinstance(calibration, (str, Path)):
         calibration = ArmCalibration.load(calibration)
     out = Path(out_dir)
+    check_disjoint([root, sess.root], out)  # never write into what is read
     results: list[dict[str, Any]] = []
     jobs = []
     for rec in sess.episodes:
