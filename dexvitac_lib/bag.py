@@ -20,13 +20,24 @@ way that loses it). Camera intrinsics go once in ``/gopro/camera_info``.
 Reading
 -------
 :func:`read_episode` reads our bags and bags recorded by ``ros2 bag record`` on a real rig
-(MCAP or sqlite3 storage), with rosbags. Damaged bags are handled, not crashed on:
+(MCAP or sqlite3 storage). MCAP files are read record by record by our own scan, never
+through an index alone: what the episode holds is decided by the data in the file, and
+the file's summary (statistics, chunk index) and ``metadata.yaml`` (files, topics,
+types, counts) are cross-checked against it. Every disagreement is a named entry of the
+read report: ``metadata["truncated"]`` (fewer messages than declared) and
+``metadata["index_mismatch"]`` (anything else: chunk time ranges, unlisted or doubly
+listed files, renamed / retyped / missing topics, byte-identical copies of chunks, which
+are read once, chunks without a CRC among checked ones). sqlite3 bags are read with rosbags.
+Storage files and ``metadata.yaml`` that are not regular files (directory, FIFO, device,
+dangling symlink) are refused before anything opens them. Damaged bags are handled, not
+crashed on:
 
 * a bag whose recorder died (no ``metadata.yaml``, MCAP file without summary/footer), a
   truncated MCAP file, or garbage inside one: with ``recover=True`` (default) every
-  complete, CRC-valid chunk is kept and ``episode.metadata["recovered"]`` is True, with
-  what was wrong and what was lost in ``metadata["recovery"]``; with ``recover=False`` a
-  :class:`~dexvitac_lib.errors.RecordingError` is raised instead.
+  complete, CRC-valid chunk is kept - after damage the scan resynchronises on the next
+  valid chunk (from the chunk index, else by search) - and ``episode.metadata["recovered"]``
+  is True, with what was wrong and what was lost in ``metadata["recovery"]``; with
+  ``recover=False`` a :class:`~dexvitac_lib.errors.RecordingError` is raised instead.
 * an empty bag, a requested stream that is absent, a contract topic with the wrong type, a
   message that does not decode: :class:`~dexvitac_lib.errors.RecordingError` naming the
   file, the stream and the problem.
@@ -1282,7 +1293,8 @@ def read_episode(bag_dir: str | Path, streams: Iterable[str] | None = None, *, r
         ``device_ns`` (N,) int64 or None, fields as in ``streams.STREAMS`` with a leading
         N axis (camera ``jpeg``: (N,) object array of bytes). ``metadata`` has
         ``storage``, ``files``, ``message_counts`` (per topic), ``ignored_topics``,
-        ``recovered`` and ``recovery`` (notes), ``warnings``.
+        ``recovered`` and ``recovery`` (notes), ``truncated`` and ``index_mismatch``
+        (cross-check findings), ``warnings`` (those findings, then decoding notes).
     Raises:
         RecordingError: naming the file, the stream and what is wrong.
     """

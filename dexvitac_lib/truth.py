@@ -44,11 +44,21 @@ def write_truth(bag_dir: str | Path, table: pd.DataFrame) -> Path:
     return out
 
 
+def _check_regular(path: Path) -> None:
+    """Refuse a sidecar that is not a regular file before opening it (a FIFO would block)."""
+    from .bag import regular_file_problem
+
+    problem = regular_file_problem(path)
+    if problem:
+        raise RecordingError(path, f"sidecar {path.name} {problem}")
+
+
 def read_truth(bag_dir: str | Path) -> pd.DataFrame | None:
     """The timing sidecar of an episode, or None when it has none (a real recording)."""
     path = Path(bag_dir) / TRUTH_FILE
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
         return None
+    _check_regular(path)
     try:
         table = pd.read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for damaged files
@@ -71,8 +81,9 @@ def write_tactile_truth(bag_dir: str | Path, force: np.ndarray, contact: np.ndar
 def read_tactile_truth(bag_dir: str | Path) -> dict[str, np.ndarray] | None:
     """``{"force": (N,5,8,16), "contact": (N,5)}`` or None when the episode has none."""
     path = Path(bag_dir) / TACTILE_TRUTH_FILE
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
         return None
+    _check_regular(path)
     try:
         with np.load(path) as z:
             per_n = np.float32(round(1.0 / TACTILE_TRUTH_STEP_N))  # steps per newton

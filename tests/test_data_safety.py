@@ -530,3 +530,20 @@ def test_no_stage_writes_into_what_it_reads(tmp_path):
     with pytest.raises(ConfigError, match="lies inside the input"):
         retarget_session(tmp_path / "aligned", session, "inspire_xarm6", session / EPISODE)
     assert _tree(session) == before
+
+
+def test_a_fifo_sidecar_is_refused_not_opened(tmp_path):
+    from dexvitac_lib.truth import read_tactile_truth, read_truth
+
+    (tmp_path / "truth.parquet").mkdir()
+    os.mkfifo(tmp_path / "tactile_truth.npz")
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(20)
+    try:
+        with pytest.raises(RecordingError, match="is a directory"):
+            read_truth(tmp_path)
+        with pytest.raises(RecordingError, match="FIFO"):
+            read_tactile_truth(tmp_path)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
