@@ -186,11 +186,15 @@ def _process(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--method", choices=("paper", "offset"), default="paper", help="alignment method")
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
     p.add_argument("--force", action="store_true", help="redo every stage")
+    p.add_argument("--allow", action="append", default=[], choices=("recovered", "truncated", "index_mismatch"),
+                   help="let episodes whose bag was recovered / is truncated / disagrees with its index into training")
 
     def run(args: argparse.Namespace) -> int:
         from .pipeline import ProcessConfig, process
+        from .quality import QualityConfig
 
-        cfg = ProcessConfig(robot=args.robot, method=args.method, workers=args.workers)
+        gate = QualityConfig(**{f"allow_{a}": True for a in args.allow})
+        cfg = ProcessConfig(robot=args.robot, method=args.method, workers=args.workers, quality=gate)
         res = process(args.session, args.out, progress=True, config=cfg, force=args.force)
         stages = ", ".join(f"{k} {v}" for k, v in res["stages"].items())
         print(f"{stages}; dataset {res['dataset']}: {res['episodes']} episodes, {res['frames']} frames")

@@ -32,6 +32,7 @@ from typing import Any, Callable
 from . import __version__
 from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot
 from .errors import ConfigError, RecordingError
+from .quality import QualityConfig
 from .safety import OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, remove_owned
 
 STAGES = ("align", "denoise", "retarget", "export")
@@ -45,6 +46,8 @@ class ProcessConfig:
     robot: embodiment name (``retarget.robot_names()``). method: alignment method
     ("paper" / "offset"). variant: denoising baseline ("dynamic" / "static").
     workers: episodes processed in parallel. video: export encoder settings.
+    quality: the quality gate's thresholds (its ``allow_*`` options let recovered,
+    truncated or index-mismatched episodes into training).
     """
 
     robot: str = "inspire_xarm6"
@@ -52,6 +55,7 @@ class ProcessConfig:
     variant: str = "dynamic"
     workers: int = 2
     video: VideoConfig = field(default_factory=VideoConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
 
     def __post_init__(self) -> None:
         from .denoise import VARIANTS
@@ -169,7 +173,8 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
     clean_partials(out, STAGE_DIRS["export"])
 
     def align() -> dict[str, Any]:
-        rep = align_session(session_dir, d["align"], method=cfg.method, workers=cfg.workers, progress=progress)
+        rep = align_session(session_dir, d["align"], method=cfg.method, workers=cfg.workers, progress=progress,
+                            quality_config=cfg.quality)
         return {"training_episodes": rep["training_episodes"], "failed": rep["failed"]}
 
     def denoise_() -> dict[str, Any]:
@@ -187,7 +192,7 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
         return {"total_episodes": info["total_episodes"], "total_frames": info["total_frames"], "excluded": skip}
 
     plan: list[tuple[str, Callable[[], dict[str, Any]], dict[str, Any], tuple[Path, ...]]] = [
-        ("align", align, {"method": cfg.method}, (session_dir,)),
+        ("align", align, {"method": cfg.method, "quality": asdict(cfg.quality)}, (session_dir,)),
         ("denoise", denoise_, {"variant": cfg.variant}, (d["align"],)),
         ("retarget", retarget, {"robot": cfg.robot}, (d["align"],)),
         ("export", export, {"video": asdict(cfg.video)}, (d["align"], d["denoise"], d["retarget"])),

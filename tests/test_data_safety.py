@@ -547,3 +547,19 @@ def test_a_fifo_sidecar_is_refused_not_opened(tmp_path):
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
+
+
+def test_process_excludes_a_truncated_episode_with_its_reason(tmp_path):
+    """An episode is never exported as complete when it is not."""
+    from dataset_fixtures import make_session
+
+    from dexvitac_lib.pipeline import ProcessConfig
+
+    session = make_session(tmp_path / "session", episodes=2, duration_s=1.5)
+    cut = load_session(session).episodes[1]
+    f = next((session / cut.path).glob("*.mcap"))
+    f.write_bytes(f.read_bytes()[: int(f.stat().st_size * 0.7)])
+    res = process(session, tmp_path / "out", progress=False, config=ProcessConfig(workers=1))
+    assert res["episodes"] == 1
+    reason = res["excluded"][cut.episode_id]
+    assert "truncated:" in reason and "recovered:" in reason
