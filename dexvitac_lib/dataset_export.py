@@ -58,7 +58,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import ConfigError, RecordingError
-from .safety import check_owned, mark_owned
+from .safety import check_owned
 from .streams import STRETCH_SPREAD, TACTILE_FRAME_HZ, TACTILE_SHAPE, stretch_spread
 
 CODEBASE_VERSION = "v3.0"
@@ -513,7 +513,7 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     check_target(target, layout)
     if target.exists() and not overwrite:
         raise ConfigError(f"export target {target} exists: pass overwrite=True (--overwrite) to replace it")
-    check_owned(target, "export", legacy_marker="_COMPLETE.json")  # replace only an export's own folder
+    check_owned(target, "export", is_export)  # replace only what an export wrote
     if robot_type is None and (layout.root / POINTER_FILE).exists():
         robot_type = _read_json(layout.root / POINTER_FILE).get("robot")
     exclude = dict(exclude or {})
@@ -526,7 +526,6 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     if tmp.exists():
         shutil.rmtree(tmp)
     (tmp / "meta").mkdir(parents=True)
-    mark_owned(tmp, "export")  # before the rename: the target is never without its marker
     (tmp / IN_PROGRESS_FILE).write_text(f"export of {layout.root} started by pid {os.getpid()}\n")
 
     tasks: dict[str, int] = {}
@@ -614,6 +613,15 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     else:
         tmp.rename(target)
     return info
+
+
+def is_export(folder: Path) -> bool:
+    """True when ``folder`` holds this exporter's own files (its provenance and info.json)."""
+    try:
+        doc = json.loads((folder / PROVENANCE_PATH).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and "episodes" in doc and (folder / INFO_PATH).is_file()
 
 
 def check_complete(root: str | Path) -> Path:

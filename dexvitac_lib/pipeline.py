@@ -30,10 +30,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import __version__
-from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot
+from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot, is_export
 from .errors import ConfigError, RecordingError
 from .quality import QualityConfig
-from .safety import OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, remove_owned
+from .safety import OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, json_field_is, remove_owned
 
 STAGES = ("align", "denoise", "retarget", "export")
 MARKER_FILE = "_COMPLETE.json"
@@ -206,11 +206,12 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
                 status[name] = "skipped"
                 summary = json.loads((d[name] / MARKER_FILE).read_text()).get("summary", {})
             else:
+                legacy = json_field_is(MARKER_FILE, "stage", name)  # folders of runs before ownership markers
                 if name != "export":  # the export replaces its folder atomically itself
-                    remove_owned(d[name], name, legacy_marker=MARKER_FILE)
+                    remove_owned(d[name], name, legacy)
                     claim_folder(d[name], name)
                 else:
-                    check_owned(d[name], name, legacy_marker=MARKER_FILE)
+                    check_owned(d[name], name, lambda f: legacy(f) or is_export(f))
                 summary = run()
                 write_marker(d[name], name, fp, summary)
                 status[name] = "ran"

@@ -4,8 +4,10 @@
   input folder (symlinks resolved), so that redoing a stage can never reach the input.
 * :func:`claim_folder` / :func:`remove_owned`: every folder a stage writes gets an
   ownership marker (``OWNER_FILE``) before anything else goes in; a folder is removed
-  only when it carries that marker for the same stage. An unmarked folder in its place is
-  refused with a clear error, never deleted.
+  only when it carries that marker for the same stage (or another proof that the stage
+  wrote it: a dataset export is known by its own provenance file, so the dataset's file
+  list stays LeRobot's). Anything else in its place is refused with a clear error, never
+  deleted.
 * :class:`OutputLock`: one run at a time per output folder. The lock file holds the pid
   of its holder; a lock whose process is dead (``kill -9``, power loss) is taken over.
 * :func:`clean_partials`: the ``.<name>.partial-<pid>`` / ``.<name>.old-<pid>`` folders
@@ -20,7 +22,7 @@ import re
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from .errors import ConfigError
 
@@ -69,39 +71,43 @@ def claim_folder(folder: str | Path, stage: str) -> Path:
     return folder
 
 
-def mark_owned(folder: str | Path, stage: str) -> None:
-    """Put the ownership marker of ``stage`` into an existing folder this run created."""
-    (Path(folder) / OWNER_FILE).write_text(json.dumps({"stage": stage, "created_by": "dexvitac_lib"}) + "\n")
-
-
-def check_owned(folder: str | Path, stage: str, legacy_marker: str | None = None) -> bool:
+def check_owned(folder: str | Path, stage: str, proof: Callable[[Path], bool] | None = None) -> bool:
     """False when ``folder`` does not exist; True when it exists and was created by ``stage``.
 
-    ``legacy_marker``: a file name whose JSON ``"stage"`` equal to ``stage`` also proves
-    ownership (folders written before ownership markers existed).
+    Ownership is the marker of ``stage`` in the folder, or ``proof(folder)`` (a file only
+    that stage writes: a completion marker of a folder written before ownership markers
+    existed, a dataset's own provenance file).
 
     Raises:
-        ConfigError: the folder (or a symlink in its place) exists without a marker of ``stage``.
+        ConfigError: the folder (or a symlink in its place) exists without proof of ``stage``.
     """
     folder = Path(folder)
     if not folder.exists() and not folder.is_symlink():
         return False
-    owned = not folder.is_symlink() and folder.is_dir() and is_owned(folder, stage)
-    if not owned and legacy_marker and folder.is_dir() and not folder.is_symlink():
-        try:
-            owned = json.loads((folder / legacy_marker).read_text()).get("stage") == stage
-        except (OSError, ValueError, AttributeError):
-            owned = False
-    if not owned:
+    real_dir = folder.is_dir() and not folder.is_symlink()
+    if not (real_dir and (is_owned(folder, stage) or (proof is not None and proof(folder)))):
         raise ConfigError(f"{folder} exists but was not created by the '{stage}' stage (no {OWNER_FILE}); "
                           "refusing to delete it: move it away or choose another output folder")
     return True
 
 
-def remove_owned(folder: str | Path, stage: str, legacy_marker: str | None = None) -> None:
+def json_field_is(relative: str, key: str, value: Any) -> Callable[[Path], bool]:
+    """A ``proof`` for :func:`check_owned`: ``folder/relative`` is a JSON object whose
+    ``key`` equals ``value``."""
+    def proof(folder: Path) -> bool:
+        f = folder / relative
+        try:
+            doc = json.loads(f.read_text()) if f.is_file() else None
+        except (OSError, ValueError):
+            return False
+        return isinstance(doc, dict) and doc.get(key) == value
+    return proof
+
+
+def remove_owned(folder: str | Path, stage: str, proof: Callable[[Path], bool] | None = None) -> None:
     """Remove ``folder`` if it exists and was created by ``stage`` (:func:`check_owned`);
     refuse (ConfigError) if it exists otherwise."""
-    if check_owned(folder, stage, legacy_marker):
+    if check_owned(folder, stage, proof):
         shutil.rmtree(folder)
 
 

@@ -120,7 +120,7 @@ def test_remove_owned_removes_only_marked_folders(tmp_path):
 def test_export_overwrite_refuses_a_folder_that_is_not_an_export(tmp_path):
     from dataset_fixtures import make_processed
 
-    from dexvitac_lib.dataset_export import export_lerobot
+    from dexvitac_lib.dataset_export import export_lerobot, is_export
 
     proc = make_processed(tmp_path / "p", episodes=1)
     target = tmp_path / "not_a_dataset"
@@ -130,7 +130,7 @@ def test_export_overwrite_refuses_a_folder_that_is_not_an_export(tmp_path):
         export_lerobot(proc, target, overwrite=True)
     assert (target / "thesis.tex").read_text() == "x"
     export_lerobot(proc, tmp_path / "ds")
-    assert safety.is_owned(tmp_path / "ds", "export")
+    assert is_export(tmp_path / "ds") and safety.check_owned(tmp_path / "ds", "export", is_export)
     export_lerobot(proc, tmp_path / "ds", overwrite=True)  # its own export: replaced
 
 
