@@ -516,7 +516,11 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     check_owned(target, "export", is_export)  # replace only what an export wrote
     if robot_type is None and (layout.root / POINTER_FILE).exists():
         robot_type = _read_json(layout.root / POINTER_FILE).get("robot")
+    from .session import load_session
+
     exclude = dict(exclude or {})
+    for key, why in load_session(layout.session_dir).rejected.items():  # the index may have changed since
+        exclude.setdefault(key, f"refused by the session index: {why}")
     ids = [e for e in passing_episodes(layout) if e not in exclude]
     if not ids:
         raise RecordingError(layout.aligned, "no episode passed the quality gate: nothing to export")

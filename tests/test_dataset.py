@@ -228,14 +228,19 @@ def test_refuses_targets_inside_the_input_or_existing(exported, tmp_path):
 
 
 def test_refuses_unsafe_task_and_episode_names(exported, tmp_path):
+    """The session index refuses the entry alone (issue #10): the others are exported and
+    the refused one is listed with its reason."""
     proc = _copy(exported[0], tmp_path)
     sess = proc.parent / "session" / "session.json"
     doc = json.loads(sess.read_text())
     doc["episodes"][0]["task"] = "../../etc"
+    bad = doc["episodes"][0]["episode_id"]
     sess.write_text(json.dumps(doc))
-    with pytest.raises(ConfigError, match="not a safe name"):
-        dx.export_lerobot(proc, tmp_path / "out")
-    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out.partial-*"))
+    info = dx.export_lerobot(proc, tmp_path / "out")
+    assert info["total_episodes"] == len(doc["episodes"]) - 1
+    prov = json.loads((tmp_path / "out" / dx.PROVENANCE_PATH).read_text())
+    assert "not a safe name" in prov["excluded"][bad]
+    assert bad not in [e["episode_id"] for e in prov["episodes"]] and not list(tmp_path.glob(".out.partial-*"))
 
 
 def test_nan_feature_is_refused_naming_episode_and_frame(exported, tmp_path):
