@@ -138,10 +138,13 @@ class Session:
 
 
 def load_session(path: str | Path) -> Session:
-    """Read a session folder (or its ``session.json``).
+    """Read a session folder (or its ``session.json``), validating every entry (see the
+    module docstring): a bad entry goes into ``Session.rejected`` with its reason, the
+    others load.
 
     Raises:
-        RecordingError: missing or malformed ``session.json``, naming the entry and key.
+        RecordingError: ``session.json`` missing, not a regular file, or not an object
+        with an "episodes" list.
     """
     from .bag import regular_file_problem
 
@@ -202,7 +205,10 @@ def _record(entry: Any, i: int, root: Path, ids: list[Any]) -> tuple[EpisodeReco
         record = EpisodeRecord(**values)
     except (TypeError, ValueError, OverflowError, ConfigError) as exc:
         return None, f"episodes[{i}] ({eid!r}): {exc}"
-    bag = (root / record.path).resolve()
+    try:
+        bag = (root / record.path).resolve()
+    except (OSError, RuntimeError) as exc:  # a name too long, a symlink loop
+        return None, f"episode {record.episode_id}: path {record.path!r} cannot be resolved ({exc})"
     if not bag.is_relative_to(root.resolve()) or bag == root.resolve():
         return None, f"episode {record.episode_id}: path {record.path!r} leads outside the session folder ({bag})"
     return record, None
