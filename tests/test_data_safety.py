@@ -22,7 +22,7 @@ import yaml
 from dexvitac_lib import bag, quality, safety
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.pipeline import process
-from dexvitac_lib.session import load_session
+from dexvitac_lib.session import Session, load_session
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 EPISODE = "fruit_0000"
@@ -218,7 +218,7 @@ def test_pool_workers_die_with_their_parent(tmp_path):
 IDS = [e["episode_id"] for e in json.loads((SAMPLE / "session.json").read_text())["episodes"][:4]]
 
 
-def _index(tmp_path, edit) -> "Session":  # noqa: F821
+def _index(tmp_path, edit) -> Session:
     root = tmp_path / "s"
     root.mkdir()
     doc = json.loads((SAMPLE / "session.json").read_text())
