@@ -64,20 +64,24 @@ def leftovers(out: Path) -> list[str]:
 @dataclass
 class KillResult:
     delay_s: float
-    stage_dirs_at_kill: list[str]
+    stage_dirs_at_kill: list[str]  # what ``out`` held when the kill came (no lock file: the run had ended)
     orphans: list[int]
     rerun: subprocess.CompletedProcess
     files: dict[str, bytes]
     leftovers: list[str]
 
 
-def kill_and_rerun(session: Path, out: Path, delay_s: float) -> KillResult:
+def kill_and_rerun(session: Path, out: Path, delay_s: float, after: str | None = None) -> KillResult:
+    """Kill ``process`` ``delay_s`` after ``out/<after>`` (a glob: a stage folder, the
+    export's partial folder) appeared, or after its start when ``after`` is None."""
     proc = subprocess.Popen(process_cmd(session, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env())
-    t_end = time.monotonic() + delay_s
     workers: set[int] = set()
-    while time.monotonic() < t_end and proc.poll() is None:
+    t_end = None if after else time.monotonic() + delay_s
+    while proc.poll() is None and (t_end is None or time.monotonic() < t_end):
         workers.update(children(proc.pid))
-        time.sleep(0.05)
+        if t_end is None and out.exists() and any(out.glob(after)):
+            t_end = time.monotonic() + delay_s
+        time.sleep(0.02)
     workers.update(children(proc.pid))
     at_kill = sorted(p.name for p in out.iterdir()) if out.exists() else []
     proc.send_signal(signal.SIGKILL)

@@ -49,8 +49,10 @@ def test_a_second_concurrent_run_is_refused_clearly(tiny):
 
 
 def test_kill_9_then_rerun_gives_the_same_dataset(tiny):
-    session, clean, wall_s = tiny
-    r = kill_and_rerun(session, session.parent / "killed", delay_s=0.6 * wall_s)  # in the later stages
+    session, clean, _ = tiny
+    # during the export (its partial folder exists), after the pool stages ran their workers
+    r = kill_and_rerun(session, session.parent / "killed", delay_s=0.3, after=".lerobot.partial-*")
+    assert ".dexvitac.lock" in r.stage_dirs_at_kill, "the run ended before the kill"
     assert r.orphans == []
     assert r.rerun.returncode == 0, r.rerun.stderr[-2000:]
     assert r.files == clean
