@@ -34,11 +34,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import __version__
-from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot
+from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot, is_export
 from .denoise import DenoiseConfig
 from .errors import ConfigError, RecordingError
 from .quality import QualityConfig
-from .safety import OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, remove_owned
+from .safety import OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, json_field_is, remove_owned
 from .sync import SyncConfig
 
 STAGES = ("align", "denoise", "retarget", "export")
@@ -63,7 +63,8 @@ class ProcessConfig:
     ("paper" / "offset"). variant: denoising baseline ("dynamic" / "static").
     workers: episodes processed in parallel. video: export encoder settings.
     sync / quality / denoise / retarget: the stages' own configs (every field goes into
-    the stage's fingerprint).
+    the stage's fingerprint; the gate's ``allow_*`` options let recovered, truncated or
+    index-mismatched episodes into training).
     """
 
     robot: str = "inspire_xarm6"
@@ -212,7 +213,7 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
 
     cfg = config or ProcessConfig(robot=robot)
     session_dir, out = Path(session_dir), Path(out_dir)
-    check_disjoint([session_dir], out)
+    check_disjoint([session_dir], out, input_what="session")
     sess = load_session(session_dir)  # a clear error before anything is written
     if not sess.episodes:
         raise RecordingError(session_dir, "no valid episode in session.json: "
@@ -280,11 +281,12 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
                 status[name] = "skipped"
                 summary = json.loads((d[name] / MARKER_FILE).read_text()).get("summary", {})
             else:
+                legacy = json_field_is(MARKER_FILE, "stage", name)  # folders of runs before ownership markers
                 if name != "export":  # the export replaces its folder atomically itself
-                    remove_owned(d[name], name, legacy_marker=MARKER_FILE)
+                    remove_owned(d[name], name, legacy)
                     claim_folder(d[name], name)
                 else:
-                    check_owned(d[name], name, legacy_marker=MARKER_FILE)
+                    check_owned(d[name], name, lambda f: legacy(f) or is_export(f))
                 summary = run()
                 write_marker(d[name], name, fp, summary)
                 status[name] = "ran"

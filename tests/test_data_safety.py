@@ -22,7 +22,7 @@ import yaml
 from dexvitac_lib import bag, quality, safety
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.pipeline import process
-from dexvitac_lib.session import load_session
+from dexvitac_lib.session import Session, load_session
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 EPISODE = "fruit_0000"
@@ -87,7 +87,7 @@ def test_process_resolves_symlinks_before_comparing(tmp_path):
     (tmp_path / "link").symlink_to(tmp_path / "parent", target_is_directory=True)
     with pytest.raises(ConfigError, match="lies inside"):
         process(session, tmp_path / "link", progress=False)
-    with pytest.raises(ConfigError, match="lies inside the input"):
+    with pytest.raises(ConfigError, match="lies inside the session"):
         process(tmp_path / "link" / "aligned", session / "out", progress=False)
     assert (session / EPISODE / f"{EPISODE}.mcap").is_file()
 
@@ -120,7 +120,7 @@ def test_remove_owned_removes_only_marked_folders(tmp_path):
 def test_export_overwrite_refuses_a_folder_that_is_not_an_export(tmp_path):
     from dataset_fixtures import make_processed
 
-    from dexvitac_lib.dataset_export import export_lerobot
+    from dexvitac_lib.dataset_export import export_lerobot, is_export
 
     proc = make_processed(tmp_path / "p", episodes=1)
     target = tmp_path / "not_a_dataset"
@@ -130,7 +130,7 @@ def test_export_overwrite_refuses_a_folder_that_is_not_an_export(tmp_path):
         export_lerobot(proc, target, overwrite=True)
     assert (target / "thesis.tex").read_text() == "x"
     export_lerobot(proc, tmp_path / "ds")
-    assert safety.is_owned(tmp_path / "ds", "export")
+    assert is_export(tmp_path / "ds") and safety.check_owned(tmp_path / "ds", "export", is_export)
     export_lerobot(proc, tmp_path / "ds", overwrite=True)  # its own export: replaced
 
 
@@ -218,7 +218,7 @@ def test_pool_workers_die_with_their_parent(tmp_path):
 IDS = [e["episode_id"] for e in json.loads((SAMPLE / "session.json").read_text())["episodes"][:4]]
 
 
-def _index(tmp_path, edit) -> "Session":  # noqa: F821
+def _index(tmp_path, edit) -> Session:
     root = tmp_path / "s"
     root.mkdir()
     doc = json.loads((SAMPLE / "session.json").read_text())
@@ -288,8 +288,12 @@ def test_align_reports_refused_entries_beside_the_others(tmp_path):
 
 
 # =============================================================== 3. file-system oddities
+class _Hang(BaseException):
+    """Raised by the alarm; a BaseException, so no ``except Exception`` in the reader swallows it."""
+
+
 def _alarm(signum, frame):
-    raise TimeoutError("hang")
+    raise _Hang()
 
 
 @pytest.mark.parametrize("kind", ["directory", "dangling_symlink", "fifo", "device", "zero_length", "sparse_huge"])
@@ -510,3 +514,52 @@ def test_a_chunk_without_crc_among_checked_ones_is_named(tmp_path, baseline):
     ep = bag.read_episode(b)
     assert _same(ep, baseline)
     assert any("carry no CRC" in m for m in ep.metadata["index_mismatch"])
+
+
+def test_no_stage_writes_into_what_it_reads(tmp_path):
+    from dexvitac_lib.denoise import denoise_aligned
+    from dexvitac_lib.retarget.stage import retarget_session
+    from dexvitac_lib.sync import align_session
+
+    session = _session(tmp_path / "session")
+    before = _tree(session)
+    with pytest.raises(ConfigError, match="lies inside the session"):
+        align_session(session, session / "aligned", workers=1, progress=False)
+    with pytest.raises(ConfigError, match="lies inside the aligned folder"):
+        denoise_aligned(session, session / "denoised", workers=1, progress=False)
+    with pytest.raises(ConfigError, match="lies inside the input"):
+        retarget_session(tmp_path / "aligned", session, "inspire_xarm6", session / EPISODE)
+    assert _tree(session) == before
+
+
+def test_a_fifo_sidecar_is_refused_not_opened(tmp_path):
+    from dexvitac_lib.truth import read_tactile_truth, read_truth
+
+    (tmp_path / "truth.parquet").mkdir()
+    os.mkfifo(tmp_path / "tactile_truth.npz")
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(20)
+    try:
+        with pytest.raises(RecordingError, match="is a directory"):
+            read_truth(tmp_path)
+        with pytest.raises(RecordingError, match="FIFO"):
+            read_tactile_truth(tmp_path)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def test_process_excludes_a_truncated_episode_with_its_reason(tmp_path):
+    """An episode is never exported as complete when it is not."""
+    from dataset_fixtures import make_session
+
+    from dexvitac_lib.pipeline import ProcessConfig
+
+    session = make_session(tmp_path / "session", episodes=2, duration_s=1.5)
+    cut = load_session(session).episodes[1]
+    f = next((session / cut.path).glob("*.mcap"))
+    f.write_bytes(f.read_bytes()[: int(f.stat().st_size * 0.7)])
+    res = process(session, tmp_path / "out", progress=False, config=ProcessConfig(workers=1))
+    assert res["episodes"] == 1
+    reason = res["excluded"][cut.episode_id]
+    assert "truncated:" in reason and "recovered:" in reason
