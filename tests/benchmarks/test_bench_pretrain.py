@@ -7,7 +7,7 @@ Stage-1 pretraining steps/s and samples/s on the CPU, side by side in one run:
 for the offline anchor ``fisheye_cnn`` and for the paper's CLIP ViT-B/16 (random weights:
 speed does not depend on them). Same model, batch (8 episodes x 16 times, with the t+1 term)
 and data: 20 synthetic episodes of 80x80 frames (the sample's camera size), 5 x 8 x 16 taxels.
-The one-off cost of filling the cache is printed too, and the peak resident memory of each
+The one-off cost of filling the cache is printed too (timed on ``BENCH_FILL_FRAMES`` frames, scaled to all), and the peak resident memory of each
 mode (each runs in its own process, so the peaks are separate). ``BENCH_STEPS`` /
 ``BENCH_CLIP_STEPS`` set the timed steps (CLIP: a few, it is slow on a CPU).
 """
@@ -24,6 +24,7 @@ import torch
 
 pytestmark = pytest.mark.benchmarks
 EPISODES, LENGTH, HW = 20, 200, 80
+FILL_FRAMES = int(os.environ.get("BENCH_FILL_FRAMES", "256"))
 
 
 def _data():
@@ -56,9 +57,13 @@ def _run(visual: str, cached: bool, steps: int, q) -> None:
     bounds = np.array([data.bounds[e] for e in sorted(data.bounds)])
     fill_s = None
     if cached:
+        # what cached_visual_features stores; the fill is timed on FILL_FRAMES frames and scaled
+        # (CLIP on every frame would take an hour on one core), the other rows are stand-ins
+        fill = min(FILL_FRAMES, len(images))
         t0 = time.perf_counter()
-        feats = enc.encode(images, batch_size=64)        # what cached_visual_features stores
-        fill_s = time.perf_counter() - t0
+        feats = torch.randn(len(images), enc.dim)
+        feats[:fill] = enc.encode(images[:fill], batch_size=64)
+        fill_s = (time.perf_counter() - t0) * len(images) / fill
     b = 0
     t0 = None
     for s in range(steps + 1):                           # step 0 warms up, untimed
@@ -96,7 +101,7 @@ def test_bench_pretrain_cached_vs_uncached():
     for visual, n in (("fisheye_cnn", steps), ("clip_vit_b16", clip_steps)):
         c, u = _measure(visual, True, steps), _measure(visual, False, n)
         print(f"{visual:13s} cached:   {c['steps_per_s']:7.2f} steps/s {c['samples_per_s']:8.0f} samples/s  "
-              f"peak RSS {c['peak_rss_mb']:.0f} MB  (cache fill: {c['frames']} frames in {c['fill_s']:.1f} s)")
+              f"peak RSS {c['peak_rss_mb']:.0f} MB  (cache fill: {c['frames']} frames in ~{c['fill_s']:.1f} s)")
         print(f"{visual:13s} uncached: {u['steps_per_s']:7.2f} steps/s {u['samples_per_s']:8.0f} samples/s  "
               f"peak RSS {u['peak_rss_mb']:.0f} MB   -> cached is {c['steps_per_s'] / u['steps_per_s']:.1f}x faster")
         assert c["steps_per_s"] > 0 and u["steps_per_s"] > 0
