@@ -192,8 +192,10 @@ def test_unknown_robot_lists_the_valid_names(tmp_path):
         assert "rh56_on_ur5" in str(err.value) and all(n in str(err.value) for n in robot_names())
     from dexvitac_lib.__main__ import main
 
-    assert main(["retarget", str(tmp_path / "aligned"), "--session", str(tmp_path / "session"),
-                 "--robot", "rh56_on_ur5", "--out", str(tmp_path / "x")]) == 2
+    with pytest.raises(SystemExit) as exit_:  # argparse refuses it against the registry's choices
+        main(["retarget", str(tmp_path / "aligned"), "--session", str(tmp_path / "session"),
+              "--robot", "rh56_on_ur5", "--out", str(tmp_path / "x")])
+    assert exit_.value.code == 2
 
 
 def test_allegro_hand_columns_are_its_actuators():
