@@ -7,16 +7,16 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 13324020856
-    message_count: 10881
+    message_count: 10885
     path: erasing_0001.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258207204941982
-  message_count: 10881
+      nanoseconds_since_epoch: 1767258207092941982
+  message_count: 10885
   relative_file_paths:
   - erasing_0001.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258207204941982
+    nanoseconds_since_epoch: 1767258207092941982
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CameraInfo
       type_description_hash: 
         RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
-  - message_count: 2652
+  - message_count: 2653
     topic_metadata:
       name: /camera/odom/sample/time_reference
       offered_qos_profiles: []
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/TimeReference
       type_description_hash: 
         RIHS01_dd66e84cf40bbb5d5a40472e6ecf2675a031334d4c426abdb2ad41801a8efc99
-  - message_count: 2652
+  - message_count: 2653
     topic_metadata:
       name: /camera/odom/sample
       offered_qos_profiles: []
@@ -51,7 +51,7 @@ rosbag2_bagfile_information:
       type: dexvitac_msgs/msg/TactileArray
       type_description_hash: 
         RIHS01_5cd0c4c89ab2788ade315f71bdf2fa1d7616f7eed3648e8a3572859decba94b1
-  - message_count: 1592
+  - message_count: 1593
     topic_metadata:
       name: /manus_glove_0/time_reference
       offered_qos_profiles: []
@@ -59,7 +59,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/TimeReference
       type_description_hash: 
         RIHS01_dd66e84cf40bbb5d5a40472e6ecf2675a031334d4c426abdb2ad41801a8efc99
-  - message_count: 1592
+  - message_count: 1593
     topic_metadata:
       name: /manus_glove_0
       offered_qos_profiles: []

@@ -3,20 +3,20 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 20184246641
+    nanoseconds: 20744365991
   files:
   - duration:
-      nanoseconds: 20184246641
-    message_count: 16486
+      nanoseconds: 20744365991
+    message_count: 16932
     path: erasing_0002.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258224893054778
-  message_count: 16486
+      nanoseconds_since_epoch: 1767258224782054778
+  message_count: 16932
   relative_file_paths:
   - erasing_0002.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258224893054778
+    nanoseconds_since_epoch: 1767258224782054778
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CameraInfo
       type_description_hash: 
         RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
-  - message_count: 1209
+  - message_count: 1241
     topic_metadata:
       name: /dexvitac/tactile
       offered_qos_profiles: []
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: dexvitac_msgs/msg/TactileArray
       type_description_hash: 
         RIHS01_5cd0c4c89ab2788ade315f71bdf2fa1d7616f7eed3648e8a3572859decba94b1
-  - message_count: 4021
+  - message_count: 4130
     topic_metadata:
       name: /camera/odom/sample/time_reference
       offered_qos_profiles: []
@@ -43,7 +43,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/TimeReference
       type_description_hash: 
         RIHS01_dd66e84cf40bbb5d5a40472e6ecf2675a031334d4c426abdb2ad41801a8efc99
-  - message_count: 4021
+  - message_count: 4130
     topic_metadata:
       name: /camera/odom/sample
       offered_qos_profiles: []
@@ -51,7 +51,7 @@ rosbag2_bagfile_information:
       type: nav_msgs/msg/Odometry
       type_description_hash: 
         RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0
-  - message_count: 2409
+  - message_count: 2474
     topic_metadata:
       name: /manus_glove_0/time_reference
       offered_qos_profiles: []
@@ -59,7 +59,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/TimeReference
       type_description_hash: 
         RIHS01_dd66e84cf40bbb5d5a40472e6ecf2675a031334d4c426abdb2ad41801a8efc99
-  - message_count: 2409
+  - message_count: 2474
     topic_metadata:
       name: /manus_glove_0
       offered_qos_profiles: []
@@ -67,7 +67,7 @@ rosbag2_bagfile_information:
       type: manus_ros2_msgs/msg/ManusGlove
       type_description_hash: 
         RIHS01_4a88e5e162aeb02986986a69b4d3c017a323ab7c6ef39b34e4f1a351151482d7
-  - message_count: 1208
+  - message_count: 1241
     topic_metadata:
       name: /gopro/image_raw/compressed/time_reference
       offered_qos_profiles: []
@@ -75,7 +75,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/TimeReference
       type_description_hash: 
         RIHS01_dd66e84cf40bbb5d5a40472e6ecf2675a031334d4c426abdb2ad41801a8efc99
-  - message_count: 1208
+  - message_count: 1241
     topic_metadata:
       name: /gopro/image_raw/compressed
       offered_qos_profiles: []

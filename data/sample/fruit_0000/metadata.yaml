@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 19070
     path: fruit_0000.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258653212518441
+      nanoseconds_since_epoch: 1767258653400518441
   message_count: 19070
   relative_file_paths:
   - fruit_0000.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258653212518441
+    nanoseconds_since_epoch: 1767258653400518441
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

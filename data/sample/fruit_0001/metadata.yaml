@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 16191
     path: fruit_0001.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258682276448110
+      nanoseconds_since_epoch: 1767258682464448110
   message_count: 16191
   relative_file_paths:
   - fruit_0001.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258682276448110
+    nanoseconds_since_epoch: 1767258682464448110
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 19060
     path: fruit_0002.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258704851576005
+      nanoseconds_since_epoch: 1767258705039576005
   message_count: 19060
   relative_file_paths:
   - fruit_0002.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258704851576005
+    nanoseconds_since_epoch: 1767258705039576005
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

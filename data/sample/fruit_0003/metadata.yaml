@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 16192
     path: fruit_0003.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258732776311937
+      nanoseconds_since_epoch: 1767258732964311937
   message_count: 16192
   relative_file_paths:
   - fruit_0003.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258732776311937
+    nanoseconds_since_epoch: 1767258732964311937
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 19058
     path: fruit_0004.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258757274751398
+      nanoseconds_since_epoch: 1767258757462751398
   message_count: 19058
   relative_file_paths:
   - fruit_0004.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258757274751398
+    nanoseconds_since_epoch: 1767258757462751398
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 11073
     path: insertion_0000.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258433265623367
+      nanoseconds_since_epoch: 1767258433453623367
   message_count: 11073
   relative_file_paths:
   - insertion_0000.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258433265623367
+    nanoseconds_since_epoch: 1767258433453623367
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 9418
     path: insertion_0001.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258453594835445
+      nanoseconds_since_epoch: 1767258453782835445
   message_count: 9418
   relative_file_paths:
   - insertion_0001.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258453594835445
+    nanoseconds_since_epoch: 1767258453782835445
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

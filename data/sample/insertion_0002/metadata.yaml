@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 11069
     path: insertion_0002.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258468675706562
+      nanoseconds_since_epoch: 1767258468863706562
   message_count: 11069
   relative_file_paths:
   - insertion_0002.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258468675706562
+    nanoseconds_since_epoch: 1767258468863706562
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 9411
     path: insertion_0003.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258487678035358
+      nanoseconds_since_epoch: 1767258487866035358
   message_count: 9411
   relative_file_paths:
   - insertion_0003.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258487678035358
+    nanoseconds_since_epoch: 1767258487866035358
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1

@@ -10,13 +10,13 @@ rosbag2_bagfile_information:
     message_count: 11082
     path: insertion_0004.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767258503818466552
+      nanoseconds_since_epoch: 1767258504006466552
   message_count: 11082
   relative_file_paths:
   - insertion_0004.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767258503818466552
+    nanoseconds_since_epoch: 1767258504006466552
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1
