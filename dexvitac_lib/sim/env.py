@@ -119,6 +119,8 @@ class EnvConfig:
         denoise: Eq. 4 settings of the online denoiser (the offline defaults).
         max_duration_s: truncation (default: the task's scripted duration x 1.5, the rig's).
         expect_hidden: the recorded hidden parameters (from_episode); reset checks them.
+        scene: the recorded scene (``sim_episode.json``'s ``scene``, :meth:`Task.scene`):
+            the first reset (or a reset with ``seed``) rebuilds exactly it, no random draws.
     """
 
     task: str = "erasing"
@@ -132,6 +134,7 @@ class EnvConfig:
     denoise: DenoiseConfig = field(default_factory=DenoiseConfig)
     max_duration_s: float | None = None
     expect_hidden: dict[str, Any] | None = None
+    scene: dict[str, Any] | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         from ..retarget.robots import get_robot
@@ -163,7 +166,8 @@ class EnvConfig:
             raise RecordingError(path, f"sidecar lacks {missing}")
         cam = meta.get("camera_size")
         kw: dict[str, Any] = {"task": meta["task"], "seed": int(meta["seed"]), "operator": meta["operator"],
-                              "camera_size": tuple(cam) if cam else None, "expect_hidden": meta["hidden"]}
+                              "camera_size": tuple(cam) if cam else None, "expect_hidden": meta["hidden"],
+                              "scene": meta.get("scene")}  # sidecars before scenes were written: re-drawn
         kw.update(overrides)
         return cls(**kw)
 
@@ -257,8 +261,13 @@ class RobotEnv(gym.Env):
         scene_seed = seed if seed is not None else (cfg.seed if self._resets == 0 else int(self.np_random.integers(2**31)))
         self._resets += 1
         self._close_world()
-        task = _make_task(cfg.task, _rng(int(scene_seed), "task"), cfg.operator)
-        if cfg.expect_hidden is not None and scene_seed == cfg.seed and _jsonable(task.hidden) != cfg.expect_hidden:
+        if cfg.scene is not None and scene_seed == cfg.seed:
+            from .tasks.base import Task
+
+            task = Task.from_scene(cfg.scene)  # the recorded scene itself (hidden parameters, placements)
+        else:
+            task = _make_task(cfg.task, _rng(int(scene_seed), "task"), cfg.operator)
+        if cfg.scene is None and cfg.expect_hidden is not None and scene_seed == cfg.seed and _jsonable(task.hidden) != cfg.expect_hidden:
             raise RecordingError(SIDECAR_FILE, f"the {cfg.task} scene rebuilt from seed {scene_seed} has hidden "
                                                f"parameters {task.hidden}, the recording {cfg.expect_hidden}")
         from ..retarget.handmodel import MIN_SOLVER_ITERATIONS
