@@ -103,7 +103,7 @@ def test_cli_collect_uses_the_simulated_rig_unless_synthetic(tmp_path, monkeypat
     assert calls == [("erasing", 1, 5, tmp_path / "sim", {"duration_s": 3.0, "camera": True, "workers": 1})]
     assert main(["collect", "--task", "all", "--episodes", "1", "--out", str(tmp_path / "sim2"), "--no-camera",
                  "--camera-size", "96", "80", "--operators", "ann", "bob"]) == 0
-    assert calls[-1] == ("all", 1, 0, tmp_path / "sim2", {"camera": False, "camera_size": (96, 80), "operators": ("ann", "bob")})
+    assert calls[-1] == ("all", 1, 0, tmp_path / "sim2", {"camera": False, "camera_size": (96, 80), "operators": ("ann", "bob"), "workers": 1})
     calls.pop()
     assert main(["collect", "--task", "erasing", "--episodes", "1", "--out", str(tmp_path / "syn"), "--synthetic", "--duration", "0.2"]) == 0
     assert len(calls) == 1  # --synthetic never calls the simulated rig
