@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from .errors import DexViTacError
+from dexvitac_lib.errors import DexViTacError
 
 TASK_NAMES = ("pipetting", "erasing", "insertion", "fruit")
 """The four task scenes (sim/tasks); listed here so the CLI need not import the simulator."""
@@ -24,7 +24,7 @@ class _RobotChoices:
     help needs them (the registry loads the hand models, so ``info`` stays light)."""
 
     def _names(self) -> tuple[str, ...]:
-        from .retarget.robots import robot_names
+        from dexvitac_lib.bodies.robots import robot_names
 
         return robot_names()
 
@@ -65,8 +65,8 @@ def _info(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     def run(args: argparse.Namespace) -> int:
-        from .folders import expect_folder
-        from .info import format_summary, summarize
+        from dexvitac_lib.folders import expect_folder
+        from dexvitac_lib.io.info import format_summary, summarize
 
         expect_folder(args.path, "episode", "session")
         summary = summarize(args.path)
@@ -95,8 +95,8 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--workers", type=int, default=1, help="simulated rig: episodes simulated in parallel processes")
 
     def run(args: argparse.Namespace) -> int:
-        from .folders import expect_new_folder
-        from .session import demos_per_hour
+        from dexvitac_lib.folders import expect_new_folder
+        from dexvitac_lib.io.session import demos_per_hour
 
         expect_new_folder(args.out)
         if not args.synthetic:
@@ -107,13 +107,13 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
             if args.operators:
                 kw["operators"] = tuple(args.operators)
             if args.jpeg_quality is not None:
-                from .sim.rig import RigConfig
+                from dexvitac_lib.sim.rig import RigConfig
 
                 kw["config"] = RigConfig(jpeg_quality=args.jpeg_quality)
             kw["workers"] = args.workers
             session = collect_session(args.task, args.episodes, args.seed, args.out, camera=not args.no_camera, **kw)
         else:
-            from .record import collect_synthetic
+            from dexvitac_lib.testing.synthetic import collect_synthetic
 
             kw = {} if args.duration is None else {"duration_s": args.duration}
             session = collect_synthetic(args.task, args.episodes, args.seed, args.out, **kw)
@@ -138,8 +138,8 @@ def _align(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
 
     def run(args: argparse.Namespace) -> int:
-        from .folders import expect_folder
-        from .sync import align_session
+        from dexvitac_lib.folders import expect_folder
+        from dexvitac_lib.process.sync import align_session
 
         expect_folder(args.session, "session")
         args.method = args.method or ("offset" if args.calibration else "paper")
@@ -163,7 +163,7 @@ def _calibrate(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--out", type=Path, default=Path("rig_calibration.json"), help="calibration file to write")
 
     def run(args: argparse.Namespace) -> int:
-        from .calibration import calibrate, format_calibration
+        from dexvitac_lib.process.calibration import calibrate, format_calibration
 
         print(format_calibration(calibrate(args.recording, args.out)))
         print(f"wrote {args.out}")
@@ -182,8 +182,8 @@ def _denoise(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
 
     def run(args: argparse.Namespace) -> int:
-        from .denoise import denoise_aligned
-        from .folders import expect_folder
+        from dexvitac_lib.process.denoise import denoise_aligned
+        from dexvitac_lib.folders import expect_folder
 
         expect_folder(args.aligned, "aligned")
         report = denoise_aligned(args.aligned, args.out, variant=args.variant, workers=args.workers)
@@ -207,8 +207,8 @@ def _export(sub: argparse._SubParsersAction) -> Runner:
                    help="add a flat observation.environment_state (tactile + hand state) for LeRobot's own policies")
 
     def run(args: argparse.Namespace) -> int:
-        from .dataset_export import export_lerobot
-        from .folders import expect_folder
+        from dexvitac_lib.dataset.export import export_lerobot
+        from dexvitac_lib.folders import expect_folder
 
         expect_folder(args.processed, "processed")
         info = export_lerobot(args.processed, args.out, overwrite=args.overwrite, progress=True,
@@ -229,8 +229,8 @@ def _view(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--out", type=Path, default=None, help="write an .rrd file instead of spawning the viewer")
 
     def run(args: argparse.Namespace) -> int:
-        from .folders import expect_folder
-        from .viewer import view
+        from dexvitac_lib.folders import expect_folder
+        from dexvitac_lib.viewer import view
 
         if args.processed is not None:
             expect_folder(args.processed, "processed")
@@ -261,9 +261,9 @@ def _process(sub: argparse._SubParsersAction) -> Runner:
                    help="let episodes whose bag was recovered / is truncated / disagrees with its index into training")
 
     def run(args: argparse.Namespace) -> int:
-        from .folders import expect_folder
-        from .pipeline import ProcessConfig, process
-        from .quality import QualityConfig
+        from dexvitac_lib.folders import expect_folder
+        from dexvitac_lib.pipeline import ProcessConfig, process
+        from dexvitac_lib.process.quality import QualityConfig
 
         expect_folder(args.session, "session")
         gate = QualityConfig(**{f"allow_{a}": True for a in args.allow})
@@ -288,19 +288,21 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--robot", default="inspire_xarm6", choices=ROBOT_CHOICES, metavar="ROBOT",
                    help="embodiment: %(choices)s")
     p.add_argument("--out", type=Path, required=True, help="output root (<episode_id>/retargeted.parquet)")
-    p.add_argument("--calibration", type=Path, default=None, help="R_c2b calibration JSON (default: see retarget.stage)")
+    p.add_argument("--calibration", type=Path, default=None, help="R_c2b calibration JSON (default: the simulated rig's exact mount for simulated "
+                        "episodes, else the arm's home pose)")
     p.add_argument("--workers", type=int, default=1, help="episodes retargeted in parallel")
     p.add_argument("--replay", action="store_true", help="then replay each episode on the simulated robot (success per task)")
 
     def run(args: argparse.Namespace) -> int:
-        from .folders import expect_folder
-        from .retarget.stage import retarget_session
+        from dexvitac_lib.folders import expect_folder
+        from dexvitac_lib.retarget.stage import retarget_session
+        from dexvitac_lib.sim.replay import sim_mount_calibration
 
         expect_folder(args.aligned, "aligned")
         if args.session is not None:
             expect_folder(args.session, "session")
         rep = retarget_session(args.aligned, args.session, args.robot, args.out, progress=True,
-                               calibration=args.calibration, workers=args.workers)
+                               calibration=args.calibration or sim_mount_calibration, workers=args.workers)
         t = rep["totals"]
         print(f"retargeted {len(rep['episodes']) - len(rep['failed'])} episodes ({t['frames']} frames) to {args.robot}: "
               f"glove held {t['glove_held']}, pose held {t['pose_held']}, clamped {t['ee_clamped']}, "
@@ -308,7 +310,7 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
         for episode_id, reason in sorted(rep["failed"].items()):
             print(f"  failed {episode_id}: {reason}")
         if args.replay:
-            from .sim.replay import replay_session
+            from dexvitac_lib.sim.replay import replay_session
 
             session = args.session or rep["session_dir"]
             table = replay_session(args.out, session, robot=args.robot, workers=args.workers,
@@ -334,7 +336,7 @@ def _replay(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--traces", nargs="+", default=(), help="episode ids whose pad-force traces go into --out")
 
     def run(args: argparse.Namespace) -> int:
-        from .sim.replay import ablation_table, replay_ablation
+        from dexvitac_lib.sim.replay import ablation_table, replay_ablation
 
         rep = replay_ablation(args.processed, variants=args.variants, episodes=args.episodes, out_file=args.out,
                               traces=args.traces)
@@ -370,7 +372,7 @@ def _train(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--resume", action="store_true", help="continue OUT/last (bit-exact)")
 
     def run(args: argparse.Namespace) -> int:
-        from .train.train import run_cli
+        from dexvitac_lib.train.train import run_cli
 
         return run_cli(args)
 
@@ -396,7 +398,7 @@ def _evaluate(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--max-duration", type=float, default=None, help="cut each rollout after this many seconds")
 
     def run(args: argparse.Namespace) -> int:
-        from .eval.evaluate import run_cli
+        from dexvitac_lib.eval.evaluate import run_cli
 
         return run_cli(args)
 
@@ -417,7 +419,7 @@ def _reproduce(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--workers", type=int, default=None, help="rollout processes (default 2)")
 
     def run(args: argparse.Namespace) -> int:
-        from .eval.reproduce import run_cli
+        from dexvitac_lib.reproduce import run_cli
 
         return run_cli(args)
 
@@ -427,7 +429,7 @@ def _reproduce(sub: argparse._SubParsersAction) -> Runner:
 
 def _sim_collect():
     """``sim.collect.collect_session`` (imported here: the simulator is heavy)."""
-    from .sim.collect import collect_session
+    from dexvitac_lib.sim.collect import collect_session
 
     return collect_session
 
@@ -441,7 +443,7 @@ def _pretrain_vision(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--seed", type=int, default=0)
 
     def run(args: argparse.Namespace) -> int:
-        from .train.pretrain_vision import VisionPretrainConfig, pretrain_vision
+        from dexvitac_lib.train.pretrain_vision import VisionPretrainConfig, pretrain_vision
 
         kw = {"seed": args.seed} | ({"steps": args.steps} if args.steps else {})
         r = pretrain_vision(args.dataset, args.out, VisionPretrainConfig(**kw))
@@ -468,7 +470,7 @@ def _pretrain(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last")
 
     def run(args: argparse.Namespace) -> int:
-        from .train.pretrain import PretrainConfig, pretrain, with_overrides
+        from dexvitac_lib.train.pretrain import PretrainConfig, pretrain, with_overrides
 
         cfg = with_overrides(PretrainConfig.from_preset(args.config), steps=args.steps, seed=args.seed,
                              visual=args.visual, visual_steps=args.visual_steps,
@@ -492,7 +494,7 @@ def _eval_representation(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--cache-dir", type=Path, default=None, help="visual feature cache folder (default DATASET/cache)")
 
     def run(args: argparse.Namespace) -> int:
-        from .eval.representation import evaluate_encoders, summary_table
+        from dexvitac_lib.eval.representation import evaluate_encoders, summary_table
 
         runs = dict(r.split("=", 1) for r in args.runs)
         report = evaluate_encoders(args.dataset, runs, args.out, cache_dir=args.cache_dir)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import RecordingError
+from dexvitac_lib.errors import RecordingError
 
 KINDS = ("session", "episode", "aligned", "denoised", "retargeted", "processed", "dataset")
 

@@ -33,24 +33,25 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable
 
-from . import __version__
-from .dataset_export import POINTER_FILE, STAGE_DIRS, VideoConfig, export_lerobot, is_export
-from .denoise import DenoiseConfig
-from .errors import ConfigError, RecordingError
-from .quality import QualityConfig
-from .safety import OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, json_field_is, remove_owned
-from .sync import SyncConfig
+from dexvitac_lib import __version__
+from dexvitac_lib.process.layout import POINTER_FILE, STAGE_DIRS
+from dexvitac_lib.dataset.export import VideoConfig, export_lerobot, is_export
+from dexvitac_lib.process.denoise import DenoiseConfig
+from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.process.quality import QualityConfig
+from dexvitac_lib.safety import (OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, json_field_is, remove_owned)
+from dexvitac_lib.process.sync import SyncConfig
 
 STAGES = ("align", "denoise", "retarget", "export")
 MARKER_FILE = "_COMPLETE.json"
-STAGE_MODULES = {"align": "dexvitac_lib.sync", "denoise": "dexvitac_lib.denoise",
-                 "retarget": "dexvitac_lib.retarget.stage", "export": "dexvitac_lib.dataset_export"}
+STAGE_MODULES = {"align": "dexvitac_lib.process.sync", "denoise": "dexvitac_lib.process.denoise",
+                 "retarget": "dexvitac_lib.retarget.stage", "export": "dexvitac_lib.dataset.export"}
 """The entry module of each stage; its code hash covers what it imports from the package."""
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
 
 def _retarget_config():
-    from .retarget.stage import RetargetConfig  # loads the hand models: only when a config is built
+    from dexvitac_lib.retarget.stage import RetargetConfig  # loads the hand models: only when a config is built
 
     return RetargetConfig()
 
@@ -78,9 +79,9 @@ class ProcessConfig:
     retarget: Any = field(default_factory=_retarget_config)  # retarget.stage.RetargetConfig
 
     def __post_init__(self) -> None:
-        from .denoise import VARIANTS
-        from .retarget import get_robot
-        from .sync import METHODS
+        from dexvitac_lib.process.denoise import VARIANTS
+        from dexvitac_lib.retarget import get_robot
+        from dexvitac_lib.process.sync import METHODS
 
         get_robot(self.robot)  # ConfigError listing the valid robots
         if self.method not in METHODS:
@@ -184,10 +185,13 @@ def write_marker(stage_dir: Path, stage: str, fp: str, summary: dict[str, Any]) 
 # --------------------------------------------------------------------------- stages
 def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None) -> dict[str, Any]:
     """The retargeting stage (``retarget/stage.py``) over every aligned episode."""
-    from .retarget import stage
+    from dexvitac_lib.retarget import stage
 
     kw = {} if config is None else {"config": config}
-    return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress, **kw)
+    from dexvitac_lib.sim.replay import sim_mount_calibration
+
+    return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress,
+                                  calibration=sim_mount_calibration, **kw)
 
 
 def _failed(report: dict[str, Any]) -> dict[str, str]:
@@ -209,7 +213,7 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
         {"stages": {stage: "ran" | "skipped"}, "dataset": path, "episodes": exported
         count, "excluded": {episode_id: reason}}.
     """
-    from .session import load_session
+    from dexvitac_lib.io.session import load_session
 
     cfg = config or ProcessConfig(robot=robot)
     session_dir, out = Path(session_dir), Path(out_dir)
@@ -227,8 +231,8 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
     """:func:`process` once ``out`` is locked (``excluded``: the refused index entries)."""
     from tqdm.auto import tqdm
 
-    from .denoise import denoise_aligned
-    from .sync import align_session
+    from dexvitac_lib.process.denoise import denoise_aligned
+    from dexvitac_lib.process.sync import align_session
 
     pointer = {"session_dir": os.path.relpath(session_dir.resolve(), out.resolve()), "robot": cfg.robot}
     text = json.dumps(pointer, indent=2) + "\n"

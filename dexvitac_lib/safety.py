@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from .errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 OWNER_FILE = ".dexvitac_owner.json"
 LOCK_FILE = ".dexvitac.lock"

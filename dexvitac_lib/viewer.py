@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, RecordingError
-from .streams import FINGERS, STRETCH_SPREAD, stretch_spread
+from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.io.streams import FINGERS, STRETCH_SPREAD, stretch_spread
 
 APP_ID = "dexvitac"
 _HEAT_GAP = 2  # columns of background between pads in the heat map
@@ -81,7 +81,7 @@ def build_recording(bag_dir: str | Path, processed: str | Path | None = None, ep
     """
     import rerun as rr
 
-    from . import bag
+    from dexvitac_lib.io import bag
 
     bag_dir = Path(bag_dir)
     episode_id = episode_id or bag_dir.name
@@ -130,8 +130,9 @@ def build_recording(bag_dir: str | Path, processed: str | Path | None = None, ep
 def _log_processed(rec, rr, processed: Path, episode_id: str, t0: int) -> None:
     import pandas as pd
 
-    from . import denoise
-    from .dataset_export import EE_COLUMNS, RETARGETED_FILE, STAGE_DIRS, check_name
+    from dexvitac_lib.process import denoise
+    from dexvitac_lib.dataset.export import EE_COLUMNS, RETARGETED_FILE, check_name
+    from dexvitac_lib.process.layout import STAGE_DIRS
 
     check_name(episode_id, "episode id")
     den_dir = processed / STAGE_DIRS["denoise"] / episode_id
@@ -157,8 +158,9 @@ def resolve_episode(episode: str | Path, processed: str | Path | None) -> tuple[
         return path, path.name
     if processed is None:
         raise ConfigError(f"{episode}: not a bag directory (give a bag directory, or an episode id with --processed)")
-    from .dataset_export import check_name, processed_layout
-    from .session import load_session
+    from dexvitac_lib.dataset.export import check_name
+    from dexvitac_lib.process.layout import processed_layout
+    from dexvitac_lib.io.session import load_session
 
     check_name(str(episode), "episode id")
     session = load_session(processed_layout(processed).session_dir)
@@ -182,13 +184,13 @@ def view(episode: str | Path, out: str | Path | None = None, processed: str | Pa
 
 
 def plot_item(dataset, i: int, fps: float | None = None):
-    """A matplotlib figure of loader item ``i`` (a :class:`~dexvitac_lib.dataset_loader.ChunkDataset`):
+    """A matplotlib figure of loader item ``i`` (a :class:`~dexvitac_lib.dataset.loader.ChunkDataset`):
     the fisheye frame, the tactile heat map (colour scale 0 .. the frame's largest taxel
     force) and the action chunk (end-effector position change, m, and the robot's hand
     actuators, rad, named from the dataset's features; padded steps shaded), in physical units."""
     import matplotlib.pyplot as plt
 
-    from .dataset_export import EE_COLUMNS, IMAGE_KEY
+    from dexvitac_lib.dataset.export import EE_COLUMNS, IMAGE_KEY
 
     it = dataset.raw(i)
     fps = fps or dataset.fps

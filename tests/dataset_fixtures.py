@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dexvitac_lib import dataset_export as dx
+from dexvitac_lib.dataset import export as dx
+from dexvitac_lib.process.layout import POINTER_FILE, STAGE_DIRS
 
 N_ARM = 6
 
@@ -61,7 +62,7 @@ def write_fake_retargeted(aligned_root: Path, out_root: Path, seed: int = 0, rob
 def make_session(root: Path, episodes: int = 2, duration_s: float = 1.5, seed: int = 0, task: str = "pipetting",
                  camera_size: tuple[int, int] = (64, 48)) -> Path:
     """A synthetic session folder (camera_size = (width, height))."""
-    from dexvitac_lib.record import collect_synthetic
+    from dexvitac_lib.testing.synthetic import collect_synthetic
 
     collect_synthetic(task, episodes, seed, root, duration_s=duration_s, camera_size=camera_size)
     return root
@@ -70,13 +71,13 @@ def make_session(root: Path, episodes: int = 2, duration_s: float = 1.5, seed: i
 def make_processed(root: Path, episodes: int = 2, duration_s: float = 1.5, seed: int = 0,
                    camera_size: tuple[int, int] = (64, 48), robot: str = ROBOT) -> Path:
     """A processed folder (session + aligned + denoised + fake retargeted + process.json)."""
-    from dexvitac_lib import denoise, sync
+    from dexvitac_lib.process import denoise, sync
 
     root = Path(root)
     session = make_session(root / "session", episodes, duration_s, seed, camera_size=camera_size)
     proc = root / "processed"
-    sync.align_session(session, proc / dx.STAGE_DIRS["align"], workers=1, progress=False)
-    denoise.denoise_aligned(proc / dx.STAGE_DIRS["align"], proc / dx.STAGE_DIRS["denoise"], workers=1, progress=False)
-    write_fake_retargeted(proc / dx.STAGE_DIRS["align"], proc / dx.STAGE_DIRS["retarget"], seed, robot)
-    (proc / dx.POINTER_FILE).write_text(json.dumps({"session_dir": str(session.resolve()), "robot": robot}))
+    sync.align_session(session, proc / STAGE_DIRS["align"], workers=1, progress=False)
+    denoise.denoise_aligned(proc / STAGE_DIRS["align"], proc / STAGE_DIRS["denoise"], workers=1, progress=False)
+    write_fake_retargeted(proc / STAGE_DIRS["align"], proc / STAGE_DIRS["retarget"], seed, robot)
+    (proc / POINTER_FILE).write_text(json.dumps({"session_dir": str(session.resolve()), "robot": robot}))
     return proc

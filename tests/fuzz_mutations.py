@@ -3,7 +3,7 @@
 Each case copies one episode bag of ``data/sample`` (or its session index) into a fresh
 folder, damages it one way - the mutation kinds below: the damage a broken disk, a
 killed recorder, a hand-edited ``metadata.yaml`` or a hostile user makes - and reads it
-back with :func:`dexvitac_lib.bag.read_episode` (or :func:`session.load_session`). The
+back with :func:`dexvitac_lib.io.bag.read_episode` (or :func:`session.load_session`). The
 result is classified against the undamaged read:
 
 * ``identical``: the same data (every stream, stamp, field and the intrinsics);
@@ -440,7 +440,8 @@ def _restore_permissions(folder: Path) -> None:
 
 def run_bag_case(episode: str, kind: str, seed: int, work: Path, baseline, ctx: dict[str, Any]) -> Result:
     """One mutated copy of ``episode``, read and classified."""
-    from dexvitac_lib import bag, quality
+    from dexvitac_lib.io import bag
+    from dexvitac_lib.process import quality
 
     rng = random.Random(f"{episode}/{kind}/{seed}")
     case = work / f"{episode}-{kind}-{seed}" / episode
@@ -523,7 +524,7 @@ def mutate_index(rng: random.Random, kind: str, doc: dict, root: Path) -> str:
 def run_index_case(kind: str, seed: int, work: Path) -> Result:
     """A session index (of the sample's 20 episodes) damaged one way, loaded
     and classified: every entry not refused must still name its own bag under its own id."""
-    from dexvitac_lib.session import load_session
+    from dexvitac_lib.io.session import load_session
 
     rng = random.Random(f"index/{kind}/{seed}")
     root = work / f"index-{kind}-{seed}" / "session"
@@ -561,7 +562,7 @@ def run_fuzz(work: Path, cases_per_kind: int, episodes: list[str] | None = None,
 
     import logging
 
-    from dexvitac_lib import bag
+    from dexvitac_lib.io import bag
 
     logging.getLogger(bag.__name__).setLevel(logging.ERROR)  # each recovery logs a line: thousands here
     doc = json.loads((SAMPLE / "session.json").read_text())

@@ -15,7 +15,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from dataset_fixtures import make_processed
-from dexvitac_lib import dataset_export as dx
+from dexvitac_lib.dataset import export as dx
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.models.act import ACTPolicy, TemporalEnsembler, load_policy, save_policy, tiny_config
 from dexvitac_lib.models.act.configuration import VISUAL_FEATURES_KEY, config_diff
@@ -197,7 +197,7 @@ def test_bad_inputs(dataset, tmp_path):
 
 
 def test_export_environment_state(dataset, tmp_path):
-    from dexvitac_lib.dataset_loader import read_frames, read_stats
+    from dexvitac_lib.dataset.loader import read_frames, read_stats
 
     ds, _ = dataset
     proc = Path(ds).parent / "processed"
@@ -340,7 +340,7 @@ def test_cls_readout_equals_a_full_encoder_layer():
 def test_position_plus_force_target_action_layout(dataset, tmp_path):
     """Both action layouts of the export: ``action`` (13 wide), and ``action`` followed by
     ``action.force_target`` (a target normal force per pad, N): 18 wide."""
-    from dexvitac_lib.dataset_loader import read_frames
+    from dexvitac_lib.dataset.loader import read_frames
 
     ds, feats = dataset
     cfg = _cfg("b2", action_keys=("action", "action.force_target"))

@@ -12,18 +12,11 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from dexvitac_lib.bag import EpisodeWriter, decode_jpeg, read_episode, require_streams, typestore
-from dexvitac_lib.drivers.manus import ManusBagSource, ManusTopicSource
-from dexvitac_lib.drivers.synthetic import SyntheticSource
+from dexvitac_lib.io.bag import EpisodeWriter, decode_jpeg, read_episode, require_streams, typestore
+from dexvitac_lib.io.drivers.manus import ManusBagSource, ManusTopicSource
+from dexvitac_lib.testing.synthetic_source import SyntheticSource
 from dexvitac_lib.errors import ConfigError, DexViTacError, RecordingError
-from dexvitac_lib.streams import (
-    CAMERA_INFO_TOPIC,
-    ERGONOMICS,
-    STREAM_NAMES,
-    STREAMS,
-    Sample,
-    confidence_to_covariance,
-)
+from dexvitac_lib.io.streams import (CAMERA_INFO_TOPIC, ERGONOMICS, STREAM_NAMES, STREAMS, Sample, confidence_to_covariance)
 
 from conftest import SYNTHETIC_INTRINSICS
 
@@ -238,7 +231,7 @@ def test_sqlite3_bag_of_a_killed_recorder_is_read_from_its_db3(tmp_path):
 
 def test_column_decoding_equals_message_by_message_decoding(synthetic_bag, tmp_path):
     """The fast path (one byte layout per topic) and rosbags' deserializer agree exactly."""
-    from dexvitac_lib import bag as B
+    from dexvitac_lib.io import bag as B
 
     _ros2_record_bag(tmp_path / "rig", StoragePlugin.MCAP)
     for path in (synthetic_bag, tmp_path / "rig"):
@@ -260,7 +253,7 @@ def test_column_decoding_equals_message_by_message_decoding(synthetic_bag, tmp_p
 
 def test_messages_with_different_layouts_take_the_slow_path(tmp_path):
     """Frame ids of varying length: no shared byte layout, decoded message by message."""
-    from dexvitac_lib import bag as B
+    from dexvitac_lib.io import bag as B
 
     ts = typestore()
     T = ts.types

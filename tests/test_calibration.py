@@ -9,14 +9,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from dexvitac_lib import calibration, sync
+from dexvitac_lib.process import calibration, sync
 from dexvitac_lib.__main__ import main
-from dexvitac_lib.bag import read_episode
+from dexvitac_lib.io.bag import read_episode
 from dexvitac_lib.sim.collect import task_list
 from dexvitac_lib.sim.rig import RigConfig, run_episode
 from dexvitac_lib.sim.sensors import DEFAULT_CLOCKS
 from dexvitac_lib.sim.tasks import RECORDABLE, TASKS
-from dexvitac_lib.truth import read_truth
+from dexvitac_lib.io.truth import read_truth
+from dexvitac_lib.testing import synthetic
 
 HALF_FRAME_MS = 1e3 / 120
 
@@ -113,7 +114,7 @@ def test_held_out_episode_aligns_within_half_a_frame(rigs, tmp_path):
     for root, _ in rigs:
         cal_file = tmp_path / f"{root.name}.json"
         assert main(["calibrate", str(root / "cal"), "--out", str(cal_file)]) == 0
-        lat = calibration.load_latencies(cal_file)
+        lat = sync.load_latencies(cal_file)
         ep, tr = read_episode(root / "held_out"), read_truth(root / "held_out")
         base = sync.align(ep, "paper", truth=tr).report["streams"]
         res = sync.align(ep, "offset", sync.SyncConfig(latency_ns=lat), tr)
@@ -124,7 +125,7 @@ def test_held_out_episode_aligns_within_half_a_frame(rigs, tmp_path):
 
 
 def test_default_alignment_is_unchanged_without_calibration():
-    ep, tr, _ = sync.synthetic_episode(4.0, seed=1, fields=False)
+    ep, tr, _ = synthetic.synthetic_episode(4.0, seed=1, fields=False)
     a = sync.align_paper(ep, truth=tr)
     assert all(v == 0 for v in a.offsets_ns.values())
     shifted = sync.align_paper(ep, sync.SyncConfig(latency_ns={"camera": 45_000_000}), tr)
@@ -137,4 +138,4 @@ def test_load_latencies_names_a_bad_file(tmp_path):
     bad = tmp_path / "rig_calibration.json"
     bad.write_text(json.dumps({"format": "something else", "latency_ns": {}}))
     with pytest.raises(Exception, match="not a rig calibration"):
-        calibration.load_latencies(bad)
+        sync.load_latencies(bad)

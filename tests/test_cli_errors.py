@@ -75,7 +75,7 @@ def test_collect_refuses_an_existing_session_or_a_file(tmp_path, capsys):
 
 
 def test_robot_choices_come_from_the_registry_and_help_shows_defaults(capsys):
-    from dexvitac_lib.retarget.robots import robot_names
+    from dexvitac_lib.bodies.robots import robot_names
 
     with pytest.raises(SystemExit):
         build_parser().parse_args(["process", "x", "--out", "y", "--robot", "no_such_robot"])

@@ -19,10 +19,12 @@ import numpy as np
 import pytest
 import yaml
 
-from dexvitac_lib import bag, quality, safety
+from dexvitac_lib.io import bag
+from dexvitac_lib.process import quality
+from dexvitac_lib import safety
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.pipeline import process
-from dexvitac_lib.session import Session, load_session
+from dexvitac_lib.io.session import Session, load_session
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 EPISODE = "fruit_0000"
@@ -120,7 +122,7 @@ def test_remove_owned_removes_only_marked_folders(tmp_path):
 def test_export_overwrite_refuses_a_folder_that_is_not_an_export(tmp_path):
     from dataset_fixtures import make_processed
 
-    from dexvitac_lib.dataset_export import export_lerobot, is_export
+    from dexvitac_lib.dataset.export import export_lerobot, is_export
 
     proc = make_processed(tmp_path / "p", episodes=1)
     target = tmp_path / "not_a_dataset"
@@ -276,7 +278,7 @@ def test_process_refuses_a_bad_index_before_any_stage_runs(tmp_path):
 
 
 def test_align_reports_refused_entries_beside_the_others(tmp_path):
-    from dexvitac_lib.sync import align_session
+    from dexvitac_lib.process.sync import align_session
 
     def edit(d):
         d["episodes"].append({**d["episodes"][0], "episode_id": "../../escaped_x"})
@@ -517,9 +519,9 @@ def test_a_chunk_without_crc_among_checked_ones_is_named(tmp_path, baseline):
 
 
 def test_no_stage_writes_into_what_it_reads(tmp_path):
-    from dexvitac_lib.denoise import denoise_aligned
+    from dexvitac_lib.process.denoise import denoise_aligned
     from dexvitac_lib.retarget.stage import retarget_session
-    from dexvitac_lib.sync import align_session
+    from dexvitac_lib.process.sync import align_session
 
     session = _session(tmp_path / "session")
     before = _tree(session)
@@ -533,7 +535,7 @@ def test_no_stage_writes_into_what_it_reads(tmp_path):
 
 
 def test_a_fifo_sidecar_is_refused_not_opened(tmp_path):
-    from dexvitac_lib.truth import read_tactile_truth, read_truth
+    from dexvitac_lib.io.truth import read_tactile_truth, read_truth
 
     (tmp_path / "truth.parquet").mkdir()
     os.mkfifo(tmp_path / "tactile_truth.npz")

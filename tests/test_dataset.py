@@ -17,12 +17,16 @@ import pytest
 import torch
 
 from dataset_fixtures import arm_joints, make_processed
-from dexvitac_lib import bag, dataset_export as dx, dataset_loader as dl, sync
+from dexvitac_lib.io import bag
+from dexvitac_lib.dataset import export as dx, loader as dl
+from dexvitac_lib.process import sync
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.retarget.robots import robot_names
+from dexvitac_lib.bodies.robots import robot_names
 from dexvitac_lib.retarget.stage import hand_columns
-from dexvitac_lib.session import load_session
-from dexvitac_lib.streams import stretch_spread
+from dexvitac_lib.io.session import load_session
+from dexvitac_lib.io.streams import stretch_spread
+from dexvitac_lib.process import aligned
+from dexvitac_lib.process.layout import POINTER_FILE, processed_layout
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +40,7 @@ def exported(tmp_path_factory):
 
 
 def _inputs(proc: Path) -> list[dx.EpisodeFrames]:
-    return list(dx.iter_export_episodes(dx.processed_layout(proc)))
+    return list(dx.iter_export_episodes(processed_layout(proc)))
 
 
 def test_layout_and_metadata_follow_v30(exported):
@@ -99,8 +103,8 @@ def test_every_registry_robot_exports_and_loads(robot, tmp_path):
 
 def test_export_refuses_a_table_lacking_the_robots_columns(tmp_path):
     proc = make_processed(tmp_path, episodes=1, duration_s=1.2, seed=1, robot="inspire_xarm6")
-    pointer = json.loads((proc / dx.POINTER_FILE).read_text())
-    (proc / dx.POINTER_FILE).write_text(json.dumps({**pointer, "robot": "allegro_xarm6"}))
+    pointer = json.loads((proc / POINTER_FILE).read_text())
+    (proc / POINTER_FILE).write_text(json.dumps({**pointer, "robot": "allegro_xarm6"}))
     with pytest.raises(RecordingError, match="lacks columns.*allegro_xarm6"):
         dx.export_lerobot(proc, tmp_path / "dataset")
 
@@ -110,7 +114,7 @@ def test_round_trip_equals_input(exported):
     frames = _inputs(proc)
     loader = dl.ChunkDataset(ds, dl.LoaderConfig(horizon=1, split="all", normalize=False))
     arrays = dl.read_frames(ds)
-    layout = dx.processed_layout(proc)
+    layout = processed_layout(proc)
     session = load_session(layout.session_dir)
     assert [int(loader[i]["index"]) for i in range(0, len(loader), 7)] == list(range(0, len(loader), 7))
     start = 0
@@ -126,7 +130,7 @@ def test_round_trip_equals_input(exported):
         assert np.array_equal(fr.tactile, den)
         rt = pd.read_parquet(proc / "retargeted" / fr.episode_id / dx.RETARGETED_FILE)
         assert np.allclose(fr.action[:, 0], rt["ee_x"]) and np.allclose(fr.state[:, -1], rt["hand_little"])
-        table, _ = sync.read_aligned(proc / "aligned" / fr.episode_id)
+        table, _ = aligned.read_aligned(proc / "aligned" / fr.episode_id)
         ep = bag.read_episode(session.episode_dir(session.episodes[e]), ["camera", "glove"])
         ok = table["glove_index"].notna().to_numpy()
         gi = table["glove_index"].to_numpy(dtype=float)[ok].astype(int)
@@ -243,13 +247,13 @@ def _copy(proc: Path, tmp_path: Path) -> Path:
     dst = tmp_path / "copy"
     shutil.copytree(proc.parent, dst, symlinks=True)
     p = dst / proc.name
-    (p / dx.POINTER_FILE).write_text(json.dumps({"session_dir": "../session", "robot": "inspire_xarm6"}))
+    (p / POINTER_FILE).write_text(json.dumps({"session_dir": "../session", "robot": "inspire_xarm6"}))
     return p
 
 
 def test_refuses_targets_inside_the_input_or_existing(exported, tmp_path):
     proc, ds = exported
-    layout = dx.processed_layout(proc)
+    layout = processed_layout(proc)
     for bad in (proc / "aligned" / "ds", layout.session_dir / "ds", proc.parent):
         with pytest.raises(ConfigError):
             dx.export_lerobot(proc, bad)
@@ -306,7 +310,7 @@ def test_only_gate_passing_episodes_are_exported(exported, tmp_path):
 _SLOW_EXPORT = """
 import sys, time
 sys.path.insert(0, {tests!r})
-from dexvitac_lib import dataset_export as dx
+from dexvitac_lib.dataset import export as dx
 add = dx._VideoWriter.add
 def slow(self, rgb):
     add(self, rgb)

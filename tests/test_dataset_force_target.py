@@ -8,7 +8,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from dataset_fixtures import make_processed
-from dexvitac_lib import dataset_export as dx, denoise
+from dexvitac_lib.dataset import export as dx
+from dexvitac_lib.process import denoise
 
 
 def test_force_target_layout_in_the_export(tmp_path):

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from dataset_fixtures import make_processed
-from dexvitac_lib import dataset_export as dx, dataset_loader as dl
-from dexvitac_lib.dataset_normalize import NORM_EPS, Normalizer
+from dexvitac_lib.dataset import export as dx, loader as dl
+from dexvitac_lib.dataset.normalize import NORM_EPS, Normalizer
 from dexvitac_lib.errors import RecordingError
 
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dexvitac_lib import denoise, sync
+from dexvitac_lib.process import denoise
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.streams import NEWTONS_PER_COUNT, TACTILE_SHAPE
+from dexvitac_lib.io.streams import NEWTONS_PER_COUNT, TACTILE_SHAPE
+from dexvitac_lib.testing import synthetic
 
 HZ = 60
 
@@ -68,7 +69,7 @@ def test_dynamic_baseline_follows_drift_static_does_not():
 
 def test_metrics_on_the_synthetic_rig():
     """Measured against the noise-free truth: raw vs static vs dynamic."""
-    ep, _, tt = sync.synthetic_episode(30.0, seed=4)
+    ep, _, tt = synthetic.synthetic_episode(30.0, seed=4)
     m = denoise.compare(ep["tactile"].fields["force"], tt["force"], tt["contact"])
     assert m["raw"]["ghost_fpr"] > 0.9  # the bias alone lights every taxel
     assert m["dynamic"]["ghost_fpr"] < 0.02 and m["dynamic"]["ghost_fpr"] <= m["static"]["ghost_fpr"]

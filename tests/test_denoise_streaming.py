@@ -6,9 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dexvitac_lib import bag, denoise
+from dexvitac_lib.io import bag
+from dexvitac_lib.process import denoise
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.streams import TACTILE_SHAPE
+from dexvitac_lib.io.streams import TACTILE_SHAPE
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 

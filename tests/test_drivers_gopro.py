@@ -7,19 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
-from dexvitac_lib.drivers import gopro
-from dexvitac_lib.drivers.base import Source
-from dexvitac_lib.drivers.gopro import (
-    GoProCaptureSource,
-    GoProFileSource,
-    encode_jpeg,
-    load_intrinsics,
-    read_stamps,
-    save_intrinsics,
-    write_stamps,
-)
+from dexvitac_lib.io.drivers import gopro
+from dexvitac_lib.io.drivers.base import Source
+from dexvitac_lib.io.drivers.gopro import (GoProCaptureSource, GoProFileSource, encode_jpeg, load_intrinsics, read_stamps, save_intrinsics, write_stamps)
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.streams import CAMERA, FisheyeIntrinsics
+from dexvitac_lib.io.streams import CAMERA, FisheyeIntrinsics
 
 W, H, N = 64, 48, 12
 T0 = 1_700_000_000_000_000_000  # epoch ns: would lose digits through float64
@@ -291,8 +283,8 @@ def test_intrinsics_missing_file(tmp_path):
 
 def test_mp4_and_stamps_recorded_into_a_bag(tmp_path, mp4):
     """GoProFileSource + intrinsics file -> record.record_offline -> bag -> read_episode."""
-    from dexvitac_lib.bag import read_episode
-    from dexvitac_lib.record import record_offline
+    from dexvitac_lib.io.bag import read_episode
+    from dexvitac_lib.io.record import record_offline
 
     csv, host, dev = _stamps(tmp_path)
     intr = load_intrinsics(save_intrinsics(EXPECTED, tmp_path / "intr.json"))

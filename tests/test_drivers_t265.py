@@ -10,10 +10,10 @@ from types import SimpleNamespace as NS
 import numpy as np
 import pytest
 
-from dexvitac_lib.drivers.base import Source
-from dexvitac_lib.drivers.t265 import T265Source, pose_sample_from_frame
+from dexvitac_lib.io.drivers.base import Source
+from dexvitac_lib.io.drivers.t265 import T265Source, pose_sample_from_frame
 from dexvitac_lib.errors import ConfigError, DexViTacError
-from dexvitac_lib.streams import POSE
+from dexvitac_lib.io.streams import POSE
 
 
 def _v(x, y, z):
@@ -206,8 +206,8 @@ def test_default_factory_configures_the_pose_stream(monkeypatch):
 
 def test_poses_recorded_into_a_bag(tmp_path):
     """T265Source (fake pipeline) -> record.record_offline -> bag -> read_episode."""
-    from dexvitac_lib.bag import read_episode
-    from dexvitac_lib.record import record_offline
+    from dexvitac_lib.io.bag import read_episode
+    from dexvitac_lib.io.record import record_offline
 
     frames = [FakePoseFrame(k, confidence=k % 4) for k in range(20)]
     holder = {}

@@ -9,24 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from dexvitac_lib.drivers.base import Source
-from dexvitac_lib.drivers.tactile_serial import (
-    FRAME_SIZE,
-    FrameParser,
-    TactileCalibration,
-    TactileFrame,
-    TactileSerialSimulator,
-    TactileSerialSource,
-    corrupt,
-    crc16_modbus,
-    decode_frame,
-    encode_frame,
-    load_calibration,
-    samples_in_frame,
-    synthetic_frames,
-)
+from dexvitac_lib.io.drivers.base import Source
+from dexvitac_lib.io.drivers.tactile_serial import (FRAME_SIZE, FrameParser, TactileCalibration, TactileFrame, TactileSerialSimulator, TactileSerialSource, corrupt, crc16_modbus, decode_frame, encode_frame, load_calibration, samples_in_frame, synthetic_frames)
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.streams import ADC_MAX, NEWTONS_PER_COUNT, TACTILE, TACTILE_SHAPE
+from dexvitac_lib.io.streams import ADC_MAX, NEWTONS_PER_COUNT, TACTILE, TACTILE_SHAPE
 
 
 def _crc_bitwise(data: bytes) -> int:
@@ -301,8 +287,8 @@ def test_through_a_pseudo_terminal():
 
 def test_live_recording_through_the_recorder(tmp_path):
     """pty -> TactileSerialSource -> record.Recorder (shared clock) -> bag -> read_episode."""
-    from dexvitac_lib.bag import read_episode
-    from dexvitac_lib.record import Recorder, SystemClock
+    from dexvitac_lib.io.bag import read_episode
+    from dexvitac_lib.io.record import Recorder, SystemClock
 
     clock = SystemClock()
     master, slave = os.openpty()

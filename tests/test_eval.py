@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.eval.evaluate import (EvalConfig, Job, PolicySource, check_held_out, dataset_seeds, evaluate,
-                                        plan_trials, run_jobs, session_seeds, summarize, wilson_interval)
-from dexvitac_lib.eval.rollout import (HoldPolicy, PolicySpec, RolloutConfig, Trial, check_compatible, failure_mode,
-                                       make_env, run_rollout)
+from dexvitac_lib.eval.evaluate import (EvalConfig, Job, PolicySource, check_held_out, evaluate, plan_trials, run_jobs, session_seeds, summarize, wilson_interval)
+from dexvitac_lib.eval.checkpoint_policy import dataset_seeds
+from dexvitac_lib.eval.rollout import (HoldPolicy, PolicySpec, RolloutConfig, Trial, check_compatible, failure_mode, make_env, run_rollout)
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 SHORT = RolloutConfig(max_duration_s=0.3)  # 18 env steps: every code path, a few seconds of wall time
@@ -226,7 +225,7 @@ tasks where an oracle can show success."""
 def test_the_oracle_succeeds_and_doing_nothing_fails_in_the_same_scene(tmp_path, task, episode):
     from dexvitac_lib.eval.evaluate import oracle_trials
     from dexvitac_lib.retarget.stage import retarget_episode
-    from dexvitac_lib.sync import align_episode_dir
+    from dexvitac_lib.process.sync import align_episode_dir
 
     proc = tmp_path / "proc"
     align_episode_dir(SAMPLE / episode, proc / "aligned" / episode)
@@ -293,7 +292,7 @@ def test_a_checkpoint_for_another_robot_or_action_layout_is_refused_before_any_r
 # ------------------------------------------------------------------ figures
 def test_fig7_table_is_the_session_index_throughput():
     from dexvitac_lib.eval.figures import efficiency_table, fig7_efficiency
-    from dexvitac_lib.session import demos_per_hour, load_session
+    from dexvitac_lib.io.session import demos_per_hour, load_session
 
     sess = load_session(SAMPLE)
     table = efficiency_table(sess)
@@ -307,8 +306,7 @@ def test_fig7_table_is_the_session_index_throughput():
 
 
 def test_fig9_flexion_and_the_tracker_error_model(tmp_path):
-    from dexvitac_lib.eval.occlusion import (SIGMA_OCCLUDED_M, SIGMA_VISIBLE_M, flexion, load_study, save_study,
-                                             tracker_standin)
+    from dexvitac_lib.eval.occlusion import (SIGMA_OCCLUDED_M, SIGMA_VISIBLE_M, flexion, load_study, save_study, tracker_standin)
 
     a, b = np.zeros(3), np.array([0.03, 0.0, 0.0])
     assert flexion(a, b, np.array([0.06, 0.0, 0.0])) == pytest.approx(0.0, abs=1e-7)

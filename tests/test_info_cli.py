@@ -8,10 +8,10 @@ import sys
 import pytest
 
 from dexvitac_lib.__main__ import main
-from dexvitac_lib.bag import EpisodeWriter
-from dexvitac_lib.drivers.synthetic import SyntheticSource
-from dexvitac_lib.info import format_summary, summarize
-from dexvitac_lib.streams import STREAM_NAMES, STREAMS
+from dexvitac_lib.io.bag import EpisodeWriter
+from dexvitac_lib.testing.synthetic_source import SyntheticSource
+from dexvitac_lib.io.info import format_summary, summarize
+from dexvitac_lib.io.streams import STREAM_NAMES, STREAMS
 
 
 def test_summary_of_a_clean_episode(synthetic_bag):
@@ -90,7 +90,7 @@ def test_info_runs_as_a_module_without_heavy_imports(synthetic_bag):
 
 def test_cli_collect_uses_the_simulated_rig_unless_synthetic(tmp_path, monkeypatch, capsys):
     import dexvitac_lib.__main__ as cli
-    from dexvitac_lib.record import collect_synthetic
+    from dexvitac_lib.testing.synthetic import collect_synthetic
 
     calls = []
 

@@ -16,7 +16,7 @@ import pytest
 lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
 
 from dataset_fixtures import make_processed  # noqa: E402
-from dexvitac_lib import dataset_export as dx, dataset_loader as dl  # noqa: E402
+from dexvitac_lib.dataset import export as dx, loader as dl  # noqa: E402
 
 
 @pytest.fixture(scope="module")

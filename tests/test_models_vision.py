@@ -7,7 +7,7 @@ import torch
 from safetensors.torch import save_file
 
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.models.vision import (ClipViT, ClipVisionConfig, build_visual_encoder, save_visual_encoder)
+from dexvitac_lib.models.vision import ClipViT, ClipVisionConfig, build_visual_encoder, save_visual_encoder
 
 SMALL = ClipVisionConfig(image_size=32, patch_size=16, width=64, layers=2, heads=2, output_dim=24)
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from dataset_fixtures import make_session
-from dexvitac_lib import dataset_loader as dl, pipeline
+from dexvitac_lib.dataset import loader as dl
+from dexvitac_lib import pipeline
 from dexvitac_lib.errors import ConfigError
 
 
@@ -89,7 +90,7 @@ def test_process_cli_and_bad_input(session, tmp_path, capsys):
 
 
 def test_changed_stage_config_or_code_redoes_the_stage(session, tmp_path, monkeypatch):
-    from dexvitac_lib.denoise import DenoiseConfig
+    from dexvitac_lib.process.denoise import DenoiseConfig
 
     out = tmp_path / "proc"
     pipeline.process(session, out, progress=False, config=_cfg())

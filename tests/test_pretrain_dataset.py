@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from dataset_fixtures import make_processed
-from dexvitac_lib import dataset_export as dx
-from dexvitac_lib.dataset_loader import read_episodes, read_info, read_video_frames
+from dexvitac_lib.dataset import export as dx
+from dexvitac_lib.dataset.loader import read_episodes, read_info, read_video_frames
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.models.feature_cache import cache_path, cached_visual_features, dataset_fingerprint
 from dexvitac_lib.models.vision import build_visual_encoder

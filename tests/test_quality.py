@@ -4,13 +4,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dexvitac_lib import quality, sync
+from dexvitac_lib.process import quality, sync
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.streams import StreamArrays
+from dexvitac_lib.io.streams import StreamArrays
+from dexvitac_lib.testing import synthetic
 
 
 def clean(seed: int = 0, duration_s: float = 6.0):
-    ep, _, _ = sync.synthetic_episode(duration_s, seed=seed)
+    ep, _, _ = synthetic.synthetic_episode(duration_s, seed=seed)
     return ep
 
 

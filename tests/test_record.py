@@ -11,12 +11,12 @@ import time
 import numpy as np
 import pytest
 
-from dexvitac_lib.bag import read_episode
-from dexvitac_lib.drivers.base import Source
-from dexvitac_lib.drivers.synthetic import SyntheticSource
+from dexvitac_lib.io.bag import read_episode
+from dexvitac_lib.io.drivers.base import Source
+from dexvitac_lib.testing.synthetic_source import SyntheticSource
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.record import BoundedBuffer, Recorder, ScaledClock, record_offline
-from dexvitac_lib.streams import STREAM_NAMES, STREAMS, FisheyeIntrinsics
+from dexvitac_lib.io.record import BoundedBuffer, Recorder, ScaledClock, record_offline
+from dexvitac_lib.io.streams import STREAM_NAMES, STREAMS, FisheyeIntrinsics
 
 NS = 1_000_000_000
 NOMINAL = {name: spec.rate_hz for name, spec in STREAMS.items()}
@@ -155,9 +155,9 @@ def test_record_offline_is_deterministic_and_merged_by_host_stamp(tmp_path):
 _CHILD = textwrap.dedent(
     """
     import sys, time
-    from dexvitac_lib.drivers.synthetic import SyntheticSource
-    from dexvitac_lib.record import Recorder, SystemClock
-    from dexvitac_lib.streams import STREAM_NAMES
+    from dexvitac_lib.testing.synthetic_source import SyntheticSource
+    from dexvitac_lib.io.record import Recorder, SystemClock
+    from dexvitac_lib.io.streams import STREAM_NAMES
     clock = SystemClock()
     rec = Recorder([SyntheticSource(n, 60.0, seed=3, live=True, clock=clock) for n in STREAM_NAMES], sys.argv[1], clock)
     rec.start()

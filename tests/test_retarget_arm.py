@@ -6,8 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.retarget import get_robot, robot_names
-from dexvitac_lib.retarget.arm import (ArmIK, CalibrationError, calibrate_r_c2b, incremental_ee_poses,
-                                       simulate_calibration_strokes)
+from dexvitac_lib.bodies.arm_ik import ArmIK
+from dexvitac_lib.retarget.arm import (CalibrationError, calibrate_r_c2b, incremental_ee_poses, simulate_calibration_strokes)
 
 
 def _angle_deg(A, B):

@@ -4,12 +4,11 @@ import pybullet as p
 import pytest
 
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.retarget import inspire
-from dexvitac_lib.retarget.allegro import build_allegro_spec
-from dexvitac_lib.retarget.handmodel import (MIN_SOLVER_ITERATIONS, PAD_AREA_M2, PAD_SIZE_M, HandKinematics,
-                                             SimHand, urdf_text)
+from dexvitac_lib.bodies import inspire
+from dexvitac_lib.bodies.allegro import build_allegro_spec
+from dexvitac_lib.bodies.handmodel import (MIN_SOLVER_ITERATIONS, PAD_AREA_M2, PAD_SIZE_M, HandKinematics, SimHand, urdf_text)
 from dexvitac_lib.retarget.ik import HUMAN_TO_ROBOT_R, HandRetargeter, IKConfig, human_to_robot_targets, scale_targets
-from dexvitac_lib.retarget.inspire import build_inspire_spec
+from dexvitac_lib.bodies.inspire import build_inspire_spec
 
 SPECS = {"inspire": build_inspire_spec, "allegro": build_allegro_spec}
 

@@ -7,16 +7,16 @@ import pybullet as p
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dexvitac_lib import bag
+from dexvitac_lib.io import bag
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.retarget import robot_names
 from dexvitac_lib.retarget.human import ergonomics_to_joints, f_h, frozen_frames, human_kinematics
-from dexvitac_lib.retarget.stage import (ArmCalibration, Retargeter, hand_columns, retarget_columns,
-                                         retarget_episode, retarget_session)
+from dexvitac_lib.retarget.stage import (ArmCalibration, Retargeter, hand_columns, retarget_columns, retarget_episode, retarget_session)
 from dexvitac_lib.sim import world
-from dexvitac_lib.sim.human_hand import JOINT_LIMITS_RAD, PINCH_POSES_DEG, HandParams, HumanHand
-from dexvitac_lib.sim.sensors import GloveCalibration, GloveConfig, GloveModel
-from dexvitac_lib.streams import FINGERS, Sample
+from dexvitac_lib.bodies.human_hand import JOINT_LIMITS_RAD, PINCH_POSES_DEG, HandParams, HumanHand
+from dexvitac_lib.bodies.glove import GloveCalibration
+from dexvitac_lib.sim.sensors import GloveConfig, GloveModel
+from dexvitac_lib.io.streams import FINGERS, Sample
 
 ISSUE_COLUMNS = ["t_anchor_ns", "hand_thumb_yaw", "hand_thumb_pitch", "hand_index", "hand_middle", "hand_ring",
                  "hand_little", "ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw",
@@ -206,7 +206,7 @@ def test_allegro_hand_columns_are_its_actuators():
 
 def test_cli_retargets_a_session(tmp_path):
     from dexvitac_lib.__main__ import main
-    from dexvitac_lib.session import EpisodeRecord, Session
+    from dexvitac_lib.io.session import EpisodeRecord, Session
 
     _episode(tmp_path, [0.02, 0.0, 0.0], name="demo_0000", n_anchors=12)
     sess = Session.create(tmp_path / "session")

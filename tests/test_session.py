@@ -8,9 +8,9 @@ import shutil
 import pytest
 
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.record import collect_synthetic
-from dexvitac_lib.session import EpisodeRecord, Session, demos_per_hour, iter_episodes, load_session
-from dexvitac_lib.streams import Episode
+from dexvitac_lib.testing.synthetic import collect_synthetic
+from dexvitac_lib.io.session import EpisodeRecord, Session, demos_per_hour, iter_episodes, load_session
+from dexvitac_lib.io.streams import Episode
 
 NS = 1_000_000_000
 KEYS = ["episode_id", "task", "environment", "operator", "start_ns", "end_ns", "duration_s", "outcome", "path"]

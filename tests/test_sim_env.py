@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dexvitac_lib.dataset_export import VideoConfig, build_features
+from dexvitac_lib.dataset.export import VideoConfig, build_features
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.features import ACTION_LAYOUTS
+from dexvitac_lib.io.features import ACTION_LAYOUTS
 from dexvitac_lib.sim.env import EnvConfig, RobotEnv
 from dexvitac_lib.sim.tasks import TASKS
 

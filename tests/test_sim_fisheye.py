@@ -11,7 +11,7 @@ import pytest
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.sim import world
 from dexvitac_lib.sim.fisheye import FisheyeCamera, project, unproject
-from dexvitac_lib.streams import FisheyeIntrinsics
+from dexvitac_lib.io.streams import FisheyeIntrinsics
 
 DISTORTED = FisheyeIntrinsics(224, 200, 70.0, 72.0, 110.0, 97.0, (0.05, -0.02, 0.01, -0.002))
 

@@ -8,9 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.sim import world
-from dexvitac_lib.sim.human_hand import (HUMAN_JOINTS, JOINT_LIMITS_RAD, PINCH_POSES_DEG, HandParams, HumanHand,
-                                         build_human_hand_urdf, human_hand_urdf)
-from dexvitac_lib.streams import ERGONOMICS, ERGONOMICS_RANGE_DEG, FINGERS
+from dexvitac_lib.bodies.human_hand import (HUMAN_JOINTS, JOINT_LIMITS_RAD, PINCH_POSES_DEG, HandParams, HumanHand, build_human_hand_urdf, human_hand_urdf)
+from dexvitac_lib.io.streams import ERGONOMICS, ERGONOMICS_RANGE_DEG, FINGERS
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from dexvitac_lib import denoise, sync
+from dexvitac_lib.process import denoise, sync
 from dexvitac_lib.retarget.stage import retarget_episode
 from dexvitac_lib.sim.replay import ablation_table, replay_ablation
 

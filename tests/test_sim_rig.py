@@ -6,19 +6,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dexvitac_lib import bag, truth
+from dexvitac_lib.io import bag, truth
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.session import load_session
+from dexvitac_lib.io.session import load_session
 from dexvitac_lib.sim import world
 from dexvitac_lib.sim.collect import TASK_SWITCH_S, collect_session, episode_seed, task_list
-from dexvitac_lib.sim.human_hand import HumanHand
+from dexvitac_lib.bodies.human_hand import HumanHand
 from dexvitac_lib.sim.rig import SIDECAR_FILE, RigConfig, run_episode
 from dexvitac_lib.sim.sensors import T265Config, T265Model
 from dexvitac_lib.sim.tactile import TactileSensorConfig
 from dexvitac_lib.sim.tasks import TASKS
-from dexvitac_lib.streams import (
-    ERGONOMICS, ERGONOMICS_RANGE_DEG, FORCE_RANGE_N, NEWTONS_PER_COUNT, STREAM_NAMES, TACTILE_SHAPE,
-)
+from dexvitac_lib.io.streams import (ERGONOMICS, ERGONOMICS_RANGE_DEG, FORCE_RANGE_N, NEWTONS_PER_COUNT, STREAM_NAMES, TACTILE_SHAPE)
 
 TASK = "pipetting"
 SEED = 11

@@ -6,12 +6,12 @@ import pandas as pd
 import pybullet as p
 import pytest
 
-from dexvitac_lib.retarget.arm import ArmIK
-from dexvitac_lib.retarget.handmodel import MIN_SOLVER_ITERATIONS
+from dexvitac_lib.bodies.arm_ik import ArmIK
+from dexvitac_lib.bodies.handmodel import MIN_SOLVER_ITERATIONS
 from dexvitac_lib.sim import world
 from dexvitac_lib.sim.replay import replay_episode, success_table
 from dexvitac_lib.sim.robot import RobotPlatform, arm_base_pose
-from dexvitac_lib.streams import STREAMS, TACTILE_SHAPE
+from dexvitac_lib.io.streams import STREAMS, TACTILE_SHAPE
 
 
 @pytest.fixture
@@ -103,7 +103,7 @@ def test_act_moves_the_end_effector_to_the_commanded_pose(client, tmp_path):
 def _fruit_episode(tmp_path, press: bool):
     """A fruit scene (sidecar as the rig writes it) and a 1 s trajectory that hovers
     over fruit 0 or comes down pressing the palm 2 cm into it."""
-    from dexvitac_lib.retarget.robots import get_robot
+    from dexvitac_lib.bodies.robots import get_robot
     from dexvitac_lib.sim.rig import _jsonable, _make_task, _rng
     from dexvitac_lib.sim.tasks.fruit import FRUIT_RADIUS_M
 

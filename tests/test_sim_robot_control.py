@@ -6,11 +6,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from dexvitac_lib.retarget.handmodel import MIN_SOLVER_ITERATIONS
+from dexvitac_lib.bodies.handmodel import MIN_SOLVER_ITERATIONS
 from dexvitac_lib.sim import world
 from dexvitac_lib.sim.robot import FINGER_ACTUATOR, AdmittanceConfig, HandServoConfig, RobotPlatform
 from dexvitac_lib.sim.tasks.base import LowPass, make_box
-from dexvitac_lib.streams import FINGERS
+from dexvitac_lib.io.streams import FINGERS
 
 MARGIN = 0.15
 """Allowed excess over the threshold of the 20 ms low-passed pad force (the tasks judge

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dexvitac_lib.paths import sample_session
-from dexvitac_lib.session import load_session
+from dexvitac_lib.io.session import load_session
 from dexvitac_lib.sim.rig import scene_from_episode
 from dexvitac_lib.sim.tasks.necessity import CONTACT_TOLERANCE_S, recorded_first_contact, replay_demonstration
 

@@ -4,18 +4,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.sim.sensors import (
-    DEFAULT_CLOCKS,
-    ClockConfig,
-    GloveCalibration,
-    GloveConfig,
-    OPTICAL_TO_T265,
-    GloveModel,
-    SensorClock,
-    T265Config,
-    T265Model,
-)
-from dexvitac_lib.streams import CAMERA, ERGONOMICS, ERGONOMICS_RANGE_DEG, TACTILE
+from dexvitac_lib.sim.sensors import (DEFAULT_CLOCKS, ClockConfig, GloveConfig, OPTICAL_TO_T265, GloveModel, SensorClock, T265Config, T265Model)
+from dexvitac_lib.bodies.glove import GloveCalibration
+from dexvitac_lib.io.streams import CAMERA, ERGONOMICS, ERGONOMICS_RANGE_DEG, TACTILE
 
 MS = 1_000_000
 

@@ -8,10 +8,10 @@ from scipy.spatial.transform import Rotation
 
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.sim import world
-from dexvitac_lib.sim.human_hand import HumanHand
-from dexvitac_lib.sim.tactile import (DEFAULT_GEOMETRY, HandPads, PadGeometry, TactileSensorConfig, TactileSensorModel,
-                                      hand_pressure, pad_pressure)
-from dexvitac_lib.streams import ADC_MAX, FINGERS, NEWTONS_PER_COUNT, PAD_AREA_MM2, TACTILE_SHAPE
+from dexvitac_lib.bodies.human_hand import HumanHand
+from dexvitac_lib.sim.tactile import (DEFAULT_GEOMETRY, HandPads, TactileSensorConfig, TactileSensorModel, hand_pressure, pad_pressure)
+from dexvitac_lib.bodies.pads import PadGeometry
+from dexvitac_lib.io.streams import ADC_MAX, FINGERS, NEWTONS_PER_COUNT, PAD_AREA_MM2, TACTILE_SHAPE
 
 PRESSER_MASS = 0.01  # kg
 PRESSER_RADIUS = 0.005  # m

@@ -314,7 +314,7 @@ def test_fruit_hidden_properties_differ_but_look_alike():
 # --------------------------------------------------------------------------- demonstrator + HumanHand
 def _demo(name, seed, duration, **kw):
     """Run the scripted demonstrator with the real hand; touch = true pad forces."""
-    from dexvitac_lib.sim.human_hand import HumanHand
+    from dexvitac_lib.bodies.human_hand import HumanHand
     from dexvitac_lib.sim.tasks.base import true_touch
 
     c = world.connect()

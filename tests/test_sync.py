@@ -9,9 +9,11 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from dexvitac_lib import sync
+from dexvitac_lib.process import sync
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.streams import STREAMS, Episode, StreamArrays
+from dexvitac_lib.io.streams import STREAMS, Episode, StreamArrays
+from dexvitac_lib.testing import synthetic
+from dexvitac_lib.process import aligned
 
 MS = 1_000_000
 
@@ -97,7 +99,7 @@ def test_slots_downsample_a_clean_clock_by_two():
 
 
 def test_offset_method_matching_step_equals_brute_force():
-    ep, truth, _ = sync.synthetic_episode(2.5, seed=3)
+    ep, truth, _ = synthetic.synthetic_episode(2.5, seed=3)
     res = sync.align_offset(ep, truth=truth)
     cfg = sync.SyncConfig()
     for s in sync.MATCHED:
@@ -108,7 +110,7 @@ def test_offset_method_matching_step_equals_brute_force():
 
 
 def test_fit_clock_removes_jitter():
-    ep, truth, _ = sync.synthetic_episode(10.0, seed=1)
+    ep, truth, _ = synthetic.synthetic_episode(10.0, seed=1)
     # with device stamps any jitter goes; from nominal slots only jitter well below the
     # period (glove: 2.5 ms of 8.3 ms puts ~6 % of messages in a neighbour's slot)
     for s, dev_too in (("glove", False), ("camera", True), ("pose", True)):
@@ -134,7 +136,7 @@ def test_paper_and_offset_on_synthetic_truth():
     method must beat matching raw host stamps for the streams whose latency it estimates."""
     paper, offset = [], []
     for seed in range(3):
-        ep, truth, _ = sync.synthetic_episode(20.0, seed=seed, images=True)
+        ep, truth, _ = synthetic.synthetic_episode(20.0, seed=seed, images=True)
         paper.append(sync.align(ep, "paper", truth=truth).report["streams"])
         offset.append(sync.align(ep, "offset", truth=truth).report["streams"])
     p95 = {(m, s): np.mean([r[s]["abs_error_ms"]["p95"] for r in rows])
@@ -152,23 +154,23 @@ def test_session_pooled_latencies_are_close_to_truth():
     cfg = sync.SyncConfig()
     diags = []
     for seed in range(6):
-        ep, _, _ = sync.synthetic_episode(10.0, seed=20 + seed, images=True)
+        ep, _, _ = synthetic.synthetic_episode(10.0, seed=20 + seed, images=True)
         fitted = {s: sync.fit_clock(a.host_ns, a.device_ns, STREAMS[s].period_ns) for s, a in ep.streams.items()}
         diags.append(sync.estimate_latencies(ep, fitted, cfg)[1])
     pooled = sync.pool_latencies(diags, cfg.latency_pairs)
-    lat = sync.SYNTH_LATENCY_MS
+    lat = synthetic.SYNTH_LATENCY_MS
     assert abs(pooled["glove"] / MS - (lat["glove"] - lat["tactile"])) < 4.0, pooled
     # the camera is chained through the pose, whose 2 ms relative latency the
     # synthetic signals cannot reveal (the estimate is rejected, see the diagnostics)
     assert abs(pooled["camera"] / MS - (lat["camera"] - lat["tactile"])) < 3.0, pooled
     assert "pose" not in pooled and not any(d["pose"]["used"] for d in diags)
-    ep, truth, _ = sync.synthetic_episode(10.0, seed=99)
+    ep, truth, _ = synthetic.synthetic_episode(10.0, seed=99)
     errs = sync.align(ep, "offset", sync.SyncConfig(latency_ns=pooled), truth=truth).report["streams"]
     assert errs["camera"]["abs_error_ms"]["p95"] < 8.34 and errs["glove"]["abs_error_ms"]["p95"] < 8.34, errs
 
 
 def test_frame_columns_and_nullable_indices(tmp_path):
-    ep, truth, _ = sync.synthetic_episode(3.0, seed=5)
+    ep, truth, _ = synthetic.synthetic_episode(3.0, seed=5)
     ep.streams["camera"] = StreamArrays("camera", np.array([], np.int64), None, {})
     res = sync.align(ep, "paper", truth=truth)
     df = res.to_frame()
@@ -178,15 +180,15 @@ def test_frame_columns_and_nullable_indices(tmp_path):
     assert res.report["streams"]["camera"]["unmatched"] == len(df)
     assert df["t_anchor_ns"].is_monotonic_increasing
     rep = sync.align_loaded(ep, tmp_path / "ep", "offset", truth=truth)
-    table, report = sync.read_aligned(tmp_path / "ep")
+    table, report = aligned.read_aligned(tmp_path / "ep")
     assert str(table["glove_index"].dtype) == "Int64" and len(table) == report["anchors"]
     assert report["quality"]["passed"] is False  # the camera stream is empty
     assert any(r.startswith("camera:") for r in report["quality"]["reasons"])
-    assert json.loads((tmp_path / "ep" / sync.REPORT_FILE).read_text())["method"] == "offset" == rep["method"]
+    assert json.loads((tmp_path / "ep" / aligned.REPORT_FILE).read_text())["method"] == "offset" == rep["method"]
 
 
 def test_no_tactile_is_a_clear_error():
-    ep, _, _ = sync.synthetic_episode(2.0, seed=0, fields=False)
+    ep, _, _ = synthetic.synthetic_episode(2.0, seed=0, fields=False)
     del ep.streams["tactile"]
     with pytest.raises(RecordingError, match="tactile"):
         sync.align(ep, "paper")
@@ -197,14 +199,14 @@ def test_no_tactile_is_a_clear_error():
 
 
 def test_one_frame_episode_aligns():
-    ep, _, _ = sync.synthetic_episode(0.02, seed=0, fields=False)
+    ep, _, _ = synthetic.synthetic_episode(0.02, seed=0, fields=False)
     res = sync.align(ep, "offset")
     assert len(res.to_frame()) == len(ep["tactile"]) <= 2
 
 
 def _write_bag(ep: Episode, bag_dir: Path) -> None:
-    from dexvitac_lib import bag
-    from dexvitac_lib.streams import Sample
+    from dexvitac_lib.io import bag
+    from dexvitac_lib.io.streams import Sample
 
     samples = []
     for name, arr in ep.streams.items():
@@ -220,13 +222,13 @@ def _write_bag(ep: Episode, bag_dir: Path) -> None:
 
 
 def test_align_session_parallel_reports_failures(tmp_path):
-    pytest.importorskip("dexvitac_lib.bag")
-    session = pytest.importorskip("dexvitac_lib.session")
-    from dexvitac_lib import truth as truth_mod
+    pytest.importorskip("dexvitac_lib.io.bag")
+    session = pytest.importorskip("dexvitac_lib.io.session")
+    from dexvitac_lib.io import truth as truth_mod
 
     sess = session.Session.create(tmp_path / "session")
     for k, dur in enumerate((3.0, 3.0)):
-        ep, truth, tactile_truth = sync.synthetic_episode(dur, seed=10 + k, images=True)
+        ep, truth, tactile_truth = synthetic.synthetic_episode(dur, seed=10 + k, images=True)
         rel = f"ep{k}"
         _write_bag(ep, sess.root / rel)
         truth_mod.write_truth(sess.root / rel, truth)
@@ -239,16 +241,16 @@ def test_align_session_parallel_reports_failures(tmp_path):
     assert rep["training_episodes"] == ["ep0", "ep1"]
     assert set(rep["failed"]) == {"broken"} and rep["failed"]["broken"]
     for k in ("ep0", "ep1"):
-        table, report = sync.read_aligned(tmp_path / "aligned" / k)
+        table, report = aligned.read_aligned(tmp_path / "aligned" / k)
         assert report["has_truth"] and report["streams"]["pose"]["abs_error_ms"]["p95"] < 8.34
     assert json.loads((tmp_path / "aligned" / sync.SESSION_REPORT_FILE).read_text())["failed"]["broken"]
     # the next stage reads these files: aligned -> denoised, with metrics from the truth
-    from dexvitac_lib import denoise
+    from dexvitac_lib.process import denoise
 
     drep = denoise.denoise_aligned(tmp_path / "aligned", tmp_path / "denoised", workers=1, progress=False)
     assert not drep["failed"] and len(drep["episodes"]) == 2
     arrays = denoise.read_denoised(tmp_path / "denoised" / "ep0")
-    n = len(sync.read_aligned(tmp_path / "aligned" / "ep0")[0])
+    n = len(aligned.read_aligned(tmp_path / "aligned" / "ep0")[0])
     assert arrays["force"].shape == (n, 5, 8, 16) and (arrays["force"] >= 0).all()
     m = drep["episodes"][0]["metrics"]
     assert m["dynamic"]["ghost_fpr"] < m["raw"]["ghost_fpr"]
@@ -277,7 +279,7 @@ def sample_errors(tmp_path_factory) -> Callable[[str], dict[str, dict[str, float
         if method not in cache:
             root, out = _sample_session(), tmp_path_factory.mktemp(method)
             rep = sync.align_session(root, out, method, workers=2, progress=False)
-            reports = [sync.read_aligned(out / e["episode_id"])[1]
+            reports = [aligned.read_aligned(out / e["episode_id"])[1]
                        for e in rep["episodes"] if e["status"] == "aligned"]
             assert reports, rep["failed"]
             assert all(r["has_truth"] for r in reports), "the sample must carry its ground truth"

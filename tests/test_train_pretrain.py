@@ -11,8 +11,7 @@ from safetensors.torch import load_file
 from pretrain_fixtures import shared_latent_data
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.models.encoders import load_touch_encoder
-from dexvitac_lib.train.pretrain import (PRESETS, PretrainConfig, TrainingError, batch_negatives, batch_rows,
-                                         train_touch)
+from dexvitac_lib.train.pretrain import (PRESETS, PretrainConfig, TrainingError, batch_negatives, batch_rows, train_touch)
 
 TINY = dict(steps=6, episodes_per_batch=3, frames_per_episode=4, eval_every=3, checkpoint_every=3, val_batches=2,
             embed_dim=16, head_hidden=32)

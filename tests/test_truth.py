@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dexvitac_lib import truth
+from dexvitac_lib.io import truth
 from dexvitac_lib.errors import RecordingError
 
 

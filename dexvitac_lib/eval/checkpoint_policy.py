@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError
-from .rollout import PolicySpec
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.eval.rollout import PolicySpec
+from dexvitac_lib.errors import RecordingError
 
 POLICY_CKPT = "policy"
 _LAYOUTS = {("action",): "position", ("action", "action.force_target"): "force_target"}
@@ -40,7 +41,7 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 def checkpoint_spec(folder: str | Path, dataset: str | Path | None) -> tuple[PolicySpec, dict[str, Any]]:
     """(the policy's spec, its ``policy.json``) from the checkpoint and its training export."""
-    from ..dataset_export import INFO_PATH, IMAGE_KEY
+    from dexvitac_lib.dataset.export import INFO_PATH, IMAGE_KEY
 
     folder = Path(folder)
     doc = _read_json(folder / f"{POLICY_CKPT}.json")
@@ -55,7 +56,7 @@ def checkpoint_spec(folder: str | Path, dataset: str | Path | None) -> tuple[Pol
     camera = None
     robot = meta.get("robot")
     if dataset is not None:
-        from .evaluate import dataset_seeds
+        from dexvitac_lib.eval.checkpoint_policy import dataset_seeds
 
         dataset = Path(dataset)
         if meta.get("dataset") not in (None, dataset.name):
@@ -84,7 +85,7 @@ class ACTCheckpointPolicy:
 
     def __init__(self, folder: str | Path, dataset: str | Path | None = None,
                  visual_weights: str | Path | None = None):
-        from ..models.act import load_policy
+        from dexvitac_lib.models.act import load_policy
 
         self.folder = Path(folder)
         self.spec, self._doc = checkpoint_spec(folder, dataset)
@@ -105,7 +106,7 @@ class ACTCheckpointPolicy:
             raise ConfigError(f"{self.folder}: a multi-task policy needs --dataset for its task index")
         import pandas as pd
 
-        from ..dataset_export import TASKS_PATH
+        from dexvitac_lib.dataset.export import TASKS_PATH
 
         tasks = pd.read_parquet(self.dataset / TASKS_PATH)
         if task not in tasks.index:
@@ -117,7 +118,7 @@ class ACTCheckpointPolicy:
             return
         want = self._doc.get("metadata", {}).get("visual_features")
         try:
-            from ..models.vision import build_visual_encoder
+            from dexvitac_lib.models.vision import build_visual_encoder
         except ImportError:
             raise ConfigError("the visual encoder (dexvitac_lib/models/vision.py) is not in this checkout; "
                               "an ACT policy cannot read camera images without it") from None
@@ -145,3 +146,29 @@ def load_checkpoint_policy(folder: str | Path, dataset: str | Path | None = None
     """An ACT checkpoint folder as a Policy (``dataset``: its training export;
     ``visual_weights``: its visual encoder's weights, default from its metadata)."""
     return ACTCheckpointPolicy(folder, dataset, visual_weights)
+
+
+def dataset_seeds(dataset_dir: str | Path) -> dict[str, set[int]]:
+    """{task: scene seeds} of the episodes a LeRobot export was made from: its provenance
+    (``meta/dexvitac.json``: the session folder, relative to the dataset, and the exported
+    episode ids) -> each episode's ``sim_episode.json``."""
+    from dexvitac_lib.dataset.export import PROVENANCE_PATH
+    from dexvitac_lib.io.session import load_session
+    from dexvitac_lib.sim.replay import load_sim_episode
+
+    dataset_dir = Path(dataset_dir)
+    prov_path = dataset_dir / PROVENANCE_PATH
+    try:
+        prov = json.loads(prov_path.read_text())
+        session_dir = (dataset_dir / prov["session_dir"]).resolve()
+        ids = {e["episode_id"] for e in prov["episodes"]}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RecordingError(prov_path, f"no readable provenance ({exc.__class__.__name__}: {exc}); the training "
+                                        "seeds cannot be checked") from None
+    sess = load_session(session_dir)
+    out: dict[str, set[int]] = {}
+    for rec in sess.episodes:
+        if rec.episode_id in ids:
+            meta = load_sim_episode(sess.episode_dir(rec))
+            out.setdefault(str(meta["task"]), set()).add(int(meta["seed"]))
+    return out

@@ -46,8 +46,8 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..errors import ConfigError, DexViTacError, RecordingError
-from .rollout import DEFAULT_ROBOT, HoldPolicy, OraclePolicy, Policy, RolloutConfig, Trial, run_rollout
+from dexvitac_lib.errors import ConfigError, DexViTacError, RecordingError
+from dexvitac_lib.eval.rollout import (DEFAULT_ROBOT, HoldPolicy, OraclePolicy, Policy, RolloutConfig, Trial, run_rollout)
 
 TASKS = ("pipetting", "erasing", "insertion", "fruit")
 TRIALS_FILE = "trials.csv"
@@ -81,40 +81,14 @@ def session_seeds(session_dir: str | Path) -> dict[str, set[int]]:
         RecordingError: an episode without a readable sidecar (its seed is unknown, so
             disjointness could not be guaranteed).
     """
-    from ..session import load_session
-    from ..sim.replay import load_sim_episode
+    from dexvitac_lib.io.session import load_session
+    from dexvitac_lib.sim.replay import load_sim_episode
 
     sess = load_session(session_dir)
     out: dict[str, set[int]] = {}
     for rec in sess.episodes:
         meta = load_sim_episode(sess.episode_dir(rec))
         out.setdefault(str(meta["task"]), set()).add(int(meta["seed"]))
-    return out
-
-
-def dataset_seeds(dataset_dir: str | Path) -> dict[str, set[int]]:
-    """{task: scene seeds} of the episodes a LeRobot export was made from: its provenance
-    (``meta/dexvitac.json``: the session folder, relative to the dataset, and the exported
-    episode ids) -> each episode's ``sim_episode.json``."""
-    from ..dataset_export import PROVENANCE_PATH
-    from ..session import load_session
-    from ..sim.replay import load_sim_episode
-
-    dataset_dir = Path(dataset_dir)
-    prov_path = dataset_dir / PROVENANCE_PATH
-    try:
-        prov = json.loads(prov_path.read_text())
-        session_dir = (dataset_dir / prov["session_dir"]).resolve()
-        ids = {e["episode_id"] for e in prov["episodes"]}
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise RecordingError(prov_path, f"no readable provenance ({exc.__class__.__name__}: {exc}); the training "
-                                        "seeds cannot be checked") from None
-    sess = load_session(session_dir)
-    out: dict[str, set[int]] = {}
-    for rec in sess.episodes:
-        if rec.episode_id in ids:
-            meta = load_sim_episode(sess.episode_dir(rec))
-            out.setdefault(str(meta["task"]), set()).add(int(meta["seed"]))
     return out
 
 
@@ -182,8 +156,8 @@ def _is_factory(policy: str) -> bool:
 def _demo_episodes(demos: str | Path) -> list[tuple[str, str, Path, Path]]:
     """(episode_id, task, retargeted dir, bag dir) of a processed folder's successful
     demonstrations, in session order."""
-    from ..dataset_export import POINTER_FILE
-    from ..session import load_session
+    from dexvitac_lib.process.layout import POINTER_FILE
+    from dexvitac_lib.io.session import load_session
 
     demos = Path(demos)
     try:
@@ -231,7 +205,7 @@ _CHECKPOINTS: dict[PolicySource, Policy] = {}
 def _cached_checkpoint(source: PolicySource) -> Policy:
     """A checkpoint policy, loaded once per process."""
     if source not in _CHECKPOINTS:
-        from .checkpoint_policy import load_checkpoint_policy
+        from dexvitac_lib.eval.checkpoint_policy import load_checkpoint_policy
 
         _CHECKPOINTS[source] = load_checkpoint_policy(source.policy, source.dataset, source.visual_weights)
     return _CHECKPOINTS[source]
@@ -280,7 +254,7 @@ def error_record(trial: Trial, error: str, wall_s: float = 0.0) -> dict[str, Any
 
 def _worker(conn, parent_pid: int) -> None:
     """A rollout process: runs the jobs it is sent until it receives None."""
-    from ..parallel import _die_with_parent
+    from dexvitac_lib.parallel import _die_with_parent
 
     _die_with_parent(parent_pid)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -473,7 +447,7 @@ def _check_policy(source: PolicySource, cfg: EvalConfig, trials: Sequence[Trial]
     environment, before any rollout (:func:`~.rollout.check_compatible`)."""
     if source.builtin:
         return
-    from .rollout import check_compatible, make_env
+    from dexvitac_lib.eval.rollout import check_compatible, make_env
 
     spec = _cached_checkpoint(source).spec
     if spec.robot != cfg.rollout.robot:
@@ -492,7 +466,7 @@ def _check_policy(source: PolicySource, cfg: EvalConfig, trials: Sequence[Trial]
 
 
 def write_rollout_video_for(out: Path, record: dict[str, Any], frames: dict[str, Any]) -> Path:
-    from .video import write_rollout_video
+    from dexvitac_lib.eval.video import write_rollout_video
 
     return write_rollout_video(out / "videos" / f"{record['task']}_seed{record['seed']}.mp4", frames["image"],
                                frames["tactile"])

@@ -5,7 +5,7 @@ Note on Fig. 7: the simulated demonstrator's scripted durations are set from the
 Fig. 7 (``Task.default_duration_s``), varied by operator speed; the simulated seconds per
 demo therefore agree with the paper by construction and are not evidence about the
 real rig. What the simulation adds is the accounting: the same session index, the same
-:func:`~dexvitac_lib.session.demos_per_hour`, and the resets between demos.
+:func:`~dexvitac_lib.io.session.demos_per_hour`, and the resets between demos.
 """
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..figures import _plt
-from ..session import Session, demos_per_hour
-from .paper import FIG7_DEMOS_PER_HOUR, FIG7_HUMAN, FIG7_MEAN_S, FIG7_S_PER_DEMO, FIG7_TELEOP, TABLE1_PCT
+from dexvitac_lib.figures import _plt
+from dexvitac_lib.io.session import Session, demos_per_hour
+from dexvitac_lib.eval.paper import (FIG7_DEMOS_PER_HOUR, FIG7_HUMAN, FIG7_MEAN_S, FIG7_S_PER_DEMO, FIG7_TELEOP, TABLE1_PCT)
 
 TASK_ORDER = ("pipetting", "erasing", "insertion", "fruit")
 

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from ..streams import FINGERS
+from dexvitac_lib.io.streams import FINGERS
 
 FIXED_CAMERAS_M = {"head": (-0.15, 0.0, 0.55), "front": (0.75, 0.25, 0.30)}
 """Fixed viewpoints (world, m): ``head`` ~40 cm behind and ~55 cm above the table's near
@@ -81,7 +81,7 @@ class OcclusionConfig:
     viewpoint: str = "fisheye"
 
     def __post_init__(self) -> None:
-        from ..errors import ConfigError
+        from dexvitac_lib.errors import ConfigError
 
         if self.viewpoint not in VIEWPOINTS:
             raise ConfigError(f"OcclusionConfig.viewpoint must be one of {VIEWPOINTS}, got {self.viewpoint!r}")
@@ -102,10 +102,10 @@ def simulate_keypoints(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConf
     joint angles."""
     import pybullet as p
 
-    from ..sim import world
-    from ..sim.human_hand import HandParams, HumanHand
-    from ..sim.replay import episode_task, load_sim_episode
-    from ..sim.tactile import hand_pressure
+    from dexvitac_lib.sim import world
+    from dexvitac_lib.bodies.human_hand import HandParams, HumanHand
+    from dexvitac_lib.sim.replay import episode_task, load_sim_episode
+    from dexvitac_lib.sim.tactile import hand_pressure
 
     meta = load_sim_episode(bag_dir)
     task = episode_task(meta, Path(bag_dir) / "sim_episode.json")
@@ -178,7 +178,8 @@ def tracker_standin(keypoints: np.ndarray, visible: np.ndarray, seed: int = 0) -
 def glove_angles(q: np.ndarray, t_s: np.ndarray, operator: str, seed: int = 0) -> np.ndarray:
     """The glove sensor model's reading of the true joint angles (T, 20) rad, mapped back
     to radians with the operator's calibration (what a calibrated glove reports)."""
-    from ..sim.sensors import GloveCalibration, GloveConfig, GloveModel
+    from dexvitac_lib.bodies.glove import GloveCalibration
+    from dexvitac_lib.sim.sensors import GloveConfig, GloveModel
 
     cal = GloveCalibration.for_operator(operator)
     ergo, _ = GloveModel(GloveConfig(), cal, np.random.default_rng(seed)).measure(q, (t_s * 1e9).astype(np.int64))
@@ -190,7 +191,7 @@ def occlusion_study(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConfig(
     the truth, the glove model and the tracker stand-in, the joint's visibility, and the
     errors (RMS, and the 95th percentile of the frame-to-frame change: jitter) of glove
     and tracker against the truth."""
-    from ..sim.human_hand import HUMAN_JOINTS
+    from dexvitac_lib.bodies.human_hand import HUMAN_JOINTS
 
     sim = simulate_keypoints(bag_dir, cfg)
     kp, vis = sim["keypoints"], sim["visible"][cfg.viewpoint]
@@ -215,7 +216,7 @@ def occlusion_study(bag_dir: str | Path, cfg: OcclusionConfig = OcclusionConfig(
 def fig9(study: dict[str, Any]):
     """One panel per finger: truth, glove and tracker stand-in (deg) over time, occluded
     frames shaded."""
-    from .figures import _plt
+    from dexvitac_lib.eval.figures import _plt
 
     plt = _plt()
     fingers = list(study["fingers"])

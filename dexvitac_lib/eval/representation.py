@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import ConfigError
-from ..models.contrastive import info_nce
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.models.contrastive import info_nce
 
 CONTACT_N = 0.2  # N per pad: above the denoised noise floor (denoising zeroes sub-threshold taxels)
 MIN_PROBE_CLASS = 10  # training frames of each class a contact probe needs
@@ -47,7 +47,7 @@ def embed(folder: str | Path | None, data, visual: torch.Tensor, rows: np.ndarra
           batch: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
     """(z_v, z_x), each (len(rows), embed_dim): the head's projection of the frozen visual features
     and the touch embedding, of the model in ``folder`` (or ``model``)."""
-    from ..train.pretrain import load_pretrained
+    from dexvitac_lib.train.pretrain import load_pretrained
 
     if model is None:
         model, _ = load_pretrained(folder)
@@ -204,7 +204,7 @@ def probes(feats_tr: np.ndarray, feats_va: np.ndarray, force_tr: np.ndarray, for
 # =========================================================================== hidden task quantities
 def session_dir(dataset_root: str | Path) -> Path | None:
     """The session the export came from (meta/dexvitac.json's relative session_dir), if it exists."""
-    from ..train.pretrain_data import read_provenance
+    from dexvitac_lib.train.pretrain_data import read_provenance
 
     rel = read_provenance(dataset_root).get("session_dir")
     if rel is None:
@@ -314,10 +314,10 @@ def evaluate_encoders(dataset: str | Path, runs: dict[str, str | Path], out: str
     probes (every stride-th: 60 Hz frames a few ms apart are near duplicates). Writes
     ``out/representation.json`` and ``out/representation.png``; returns the report.
     """
-    from ..models.feature_cache import cached_visual_features
-    from ..models.vision import build_visual_encoder
-    from ..train.pretrain import PretrainConfig, PretrainModel, load_pretrained
-    from ..train.pretrain_data import load_pretrain_data
+    from dexvitac_lib.models.feature_cache import cached_visual_features
+    from dexvitac_lib.models.vision import build_visual_encoder
+    from dexvitac_lib.train.pretrain import PretrainConfig, PretrainModel, load_pretrained
+    from dexvitac_lib.train.pretrain_data import load_pretrain_data
 
     if not runs:
         raise ConfigError("evaluate_encoders: give at least one pretraining run")

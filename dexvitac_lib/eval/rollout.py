@@ -30,7 +30,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 DEFAULT_ROBOT = "inspire_xarm6"
 
@@ -154,7 +154,7 @@ class OraclePolicy:
     joint_space = True
 
     def __init__(self, retargeted: str | Path, bag_dir: str | Path, robot: str = DEFAULT_ROBOT):
-        from ..sim.replay import _read_retargeted, _trajectory, load_sim_episode
+        from dexvitac_lib.sim.replay import _read_retargeted, _trajectory, load_sim_episode
 
         df, f = _read_retargeted(retargeted)
         self.meta = load_sim_episode(bag_dir)
@@ -234,7 +234,7 @@ def failure_mode(task: str, success: bool, reason: str, stats: dict[str, Any],
 # ----------------------------------------------------------------------- rollout ----
 def make_env(spec: PolicySpec, trial: Trial, cfg: RolloutConfig):
     """The RobotEnv of one trial (the camera at the size the policy reads, if it does)."""
-    from ..sim.env import EnvConfig, RobotEnv
+    from dexvitac_lib.sim.env import EnvConfig, RobotEnv
 
     camera = spec.camera_size or cfg.camera_size
     env_cfg = EnvConfig(task=trial.task, robot=cfg.robot, layout=cfg.layout, seed=int(trial.seed), operator=trial.operator,

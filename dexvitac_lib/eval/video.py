@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 FPS = 60
 DEFAULT_VMAX_N = 0.5

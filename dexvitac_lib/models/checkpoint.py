@@ -15,7 +15,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from ..errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 
 def save_checkpoint(tensors: dict[str, torch.Tensor], folder: str | Path, name: str, config: dict[str, Any]) -> Path:

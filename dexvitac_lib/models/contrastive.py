@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 
 def info_nce(u: torch.Tensor, v: torch.Tensor, temperature: torch.Tensor | float, *,

@@ -18,8 +18,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from ..errors import ConfigError
-from ..streams import TACTILE_SHAPE
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.io.streams import TACTILE_SHAPE
 
 N_PADS, PAD_ROWS, PAD_COLS = TACTILE_SHAPE
 
@@ -120,7 +120,7 @@ TOUCH_CKPT = "touch_encoder"
 
 def save_touch_encoder(encoder: TouchEncoder, folder, metadata: dict | None = None):
     """Save ``folder/touch_encoder.safetensors`` + ``touch_encoder.json`` (config + metadata)."""
-    from .checkpoint import save_checkpoint
+    from dexvitac_lib.models.checkpoint import save_checkpoint
 
     return save_checkpoint(encoder.state_dict(), folder, TOUCH_CKPT,
                            {"touch_encoder": encoder.cfg.to_dict(), "metadata": metadata or {}})
@@ -128,7 +128,7 @@ def save_touch_encoder(encoder: TouchEncoder, folder, metadata: dict | None = No
 
 def load_touch_encoder(folder) -> TouchEncoder:
     """Rebuild a :class:`TouchEncoder` from :func:`save_touch_encoder`'s folder."""
-    from .checkpoint import load_checkpoint, load_into
+    from dexvitac_lib.models.checkpoint import load_checkpoint, load_into
 
     tensors, config = load_checkpoint(folder, TOUCH_CKPT)
     if "touch_encoder" not in config:

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import torch
 
-from ..dataset_export import IMAGE_KEY, INFO_PATH
-from ..dataset_loader import read_episodes, read_info, read_video_frames
-from ..errors import ConfigError
-from .vision import VisualEncoder
+from dexvitac_lib.dataset.export import IMAGE_KEY, INFO_PATH
+from dexvitac_lib.dataset.loader import read_episodes, read_info, read_video_frames
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.models.vision import VisualEncoder
 
 CACHE_DIR = "cache"
 EPISODE_FIELDS = ("episode_index", "length", "dataset_from_index", "dataset_to_index")

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 VISUAL_ENCODERS = ("fisheye_cnn", "clip_vit_b16")
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)  # OpenAI CLIP preprocessing (RGB, [0, 1] scale)
@@ -292,7 +292,7 @@ def build_visual_encoder(name: str = "fisheye_cnn", weights: str | Path | None =
     Raises:
         ConfigError: unknown name, missing or unreadable weights, weights that do not fit.
     """
-    from .checkpoint import load_into
+    from dexvitac_lib.models.checkpoint import load_into
 
     if name not in VISUAL_ENCODERS:
         raise ConfigError(f"unknown visual encoder {name!r}: choose one of {', '.join(VISUAL_ENCODERS)}")
@@ -323,7 +323,7 @@ def build_visual_encoder(name: str = "fisheye_cnn", weights: str | Path | None =
 
 def save_visual_encoder(encoder: VisualEncoder, folder: str | Path, metadata: dict | None = None) -> Path:
     """``folder/<name>.safetensors`` (official key names for CLIP) + ``<name>.json``; returns the file."""
-    from .checkpoint import save_checkpoint
+    from dexvitac_lib.models.checkpoint import save_checkpoint
 
     save_checkpoint(encoder.state_dict(), folder, encoder.name,
                     {"visual_encoder": encoder.config_dict(), "name": encoder.name,

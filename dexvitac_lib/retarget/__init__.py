@@ -5,6 +5,6 @@ Modules: ``handmodel`` (hand spec -> URDF, numpy kinematics, PyBullet loading wi
 couplings), ``inspire`` / ``allegro`` (the two generated hands), ``ik`` (F_R),
 ``arm`` (Eq. 2-3, calibration, arm IK), ``robots`` (the embodiment registry).
 """
-from dexvitac_lib.retarget.robots import ROBOTS, RobotConfig, get_robot, robot_names
+from dexvitac_lib.bodies.robots import ROBOTS, RobotConfig, get_robot, robot_names
 
 __all__ = ["ROBOTS", "RobotConfig", "get_robot", "robot_names"]

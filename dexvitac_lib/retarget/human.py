@@ -28,9 +28,9 @@ from functools import lru_cache
 import numpy as np
 
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.sim.human_hand import HUMAN_JOINTS, JOINT_LIMITS_RAD, HandParams, human_hand_urdf
-from dexvitac_lib.sim.sensors import GloveCalibration
-from dexvitac_lib.streams import ERGONOMICS, FINGERS
+from dexvitac_lib.bodies.human_hand import HUMAN_JOINTS, JOINT_LIMITS_RAD, HandParams, human_hand_urdf
+from dexvitac_lib.bodies.glove import GloveCalibration
+from dexvitac_lib.io.streams import ERGONOMICS, FINGERS
 
 
 # ---------------------------------------------------------------- glove -> joints ----

@@ -13,7 +13,7 @@ switching hands changes only the spec (and so F_R), nothing upstream.
 
 Targets ``t`` are pad-centre positions in the robot hand base frame (m; +z distal, +x
 out of the palm, +y towards the thumb). :func:`human_to_robot_targets` takes the human
-hand's pad centres (dexvitac_lib.sim.human_hand wrist frame: +x distal, +y radial, +z
+hand's pad centres (dexvitac_lib.bodies.human_hand wrist frame: +x distal, +y radial, +z
 dorsal), rotates them into that convention and scales them about the wrist by
 ``robot hand length / human hand length`` (wrist to middle fingertip; longest fingertip
 for a 4-finger hand) — the documented human -> robot scale.
@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.retarget.handmodel import HandKinematics, HandSpec
-from dexvitac_lib.streams import FINGERS
+from dexvitac_lib.bodies.handmodel import HandKinematics, HandSpec
+from dexvitac_lib.io.streams import FINGERS
 
 
 @dataclass(frozen=True)

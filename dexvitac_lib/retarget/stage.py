@@ -30,11 +30,11 @@ Output per episode, ``OUT/<episode_id>/``:
 
 Calibration (the T265 odometry frame in the arm base frame, R_c2b, and where the
 tracker starts): from a JSON file when given (``R_c2b``, optionally ``tracker0_pos`` /
-``tracker0_quat``, e.g. from :func:`.arm.calibrate_r_c2b`); else, for a simulated
-episode (a ``sim_episode.json`` beside the bag), the exact mounting of the simulated
-rig: the scene is rebuilt from the episode's seed, the T265's start pose in the world
-is expressed in the arm base frame of ``sim.robot.ARM_BASE_POSE``; else the operator is
-assumed to have started with the hand posed like the robot hand at the arm's home.
+``tracker0_quat``, e.g. from :func:`.arm.calibrate_r_c2b`); or from a *provider*, a
+callable ``(bag_dir, robot, p0, R0) -> (R_c2b, tracker0_pos, tracker0_quat, source) | None``
+asked per episode (the pipeline passes :func:`dexvitac_lib.sim.replay.sim_mount_calibration`,
+the simulated rig's exact mounting, which answers None for a real recording); else the
+operator is assumed to have started with the hand posed like the robot hand at the arm's home.
 """
 from __future__ import annotations
 
@@ -42,23 +42,24 @@ import json
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-from dexvitac_lib import features
+from dexvitac_lib.io import features
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.features import EE_COLUMNS
+from dexvitac_lib.io.features import EE_COLUMNS
 from dexvitac_lib.parallel import map_episodes
-from dexvitac_lib.retarget.arm import ArmIK, incremental_ee_poses
+from dexvitac_lib.bodies.arm_ik import ArmIK
+from dexvitac_lib.retarget.arm import incremental_ee_poses
 from dexvitac_lib.retarget.human import f_h, frozen_frames
 from dexvitac_lib.retarget.ik import HUMAN_TO_ROBOT_R, HandRetargeter, IKConfig, human_to_robot_targets
-from dexvitac_lib.retarget.robots import RobotConfig, get_robot
+from dexvitac_lib.bodies.robots import RobotConfig, get_robot
 from dexvitac_lib.safety import check_disjoint
-from dexvitac_lib.sim.human_hand import HandParams
-from dexvitac_lib.sim.sensors import GloveCalibration
+from dexvitac_lib.bodies.human_hand import HandParams, t265_mount_in_wrist
+from dexvitac_lib.bodies.glove import GloveCalibration
 
 RETARGETED_FILE = "retargeted.parquet"
 REPORT_FILE = "retarget_report.json"
@@ -120,18 +121,13 @@ class ArmCalibration:
                 "tracker0_quat": None if self.tracker0_quat is None else np.round(self.tracker0_quat, 9).tolist()}
 
 
+CalibrationProvider = Callable[..., "tuple[np.ndarray, np.ndarray, np.ndarray, str] | None"]
+
+
 @lru_cache(maxsize=4)
 def _t265_in_wrist(params: HandParams) -> tuple[np.ndarray, np.ndarray]:
-    """The T265 mount in the human wrist frame (position, rotation), read from the hand
-    model itself (a hand at the identity wrist pose in a throwaway client)."""
-    from dexvitac_lib.sim import world
-    from dexvitac_lib.sim.human_hand import HumanHand
-
-    client = world.connect()
-    try:
-        pos, quat = HumanHand(client, params, base_pos=(0, 0, 0), base_quat=(0, 0, 0, 1)).t265_mount_pose()
-    finally:
-        world.disconnect(client)
+    """The T265 mount in the human wrist frame (position, rotation), from the hand model."""
+    pos, quat = t265_mount_in_wrist(params)
     return np.asarray(pos), Rotation.from_quat(quat).as_matrix()
 
 
@@ -148,22 +144,6 @@ def tracker_to_flange(robot: RobotConfig, params: HandParams = HandParams()) -> 
     wrist_to_hand = _pose(np.zeros(3), HUMAN_TO_ROBOT_R.T)  # robot axes in the human wrist frame
     flange_to_hand = _pose(robot.mount_pos, Rotation.from_quat(robot.mount_quat).as_matrix())
     return np.linalg.inv(_pose(m_pos, m_R)) @ wrist_to_hand @ np.linalg.inv(flange_to_hand)
-
-
-def sim_calibration(bag_dir: str | Path, robot: RobotConfig, p0: np.ndarray, R0: np.ndarray) -> ArmCalibration:
-    """The simulated rig's exact calibration for one episode: the T265's start pose in
-    the scene (rebuilt from ``sim_episode.json``) in the arm base frame of
-    ``sim.robot.ARM_BASE_POSE``. ``p0, R0``: the odometry pose at the first anchor."""
-    from dexvitac_lib.sim.replay import human_start_pose, load_sim_episode
-    from dexvitac_lib.sim.robot import arm_base_pose
-
-    start = human_start_pose(load_sim_episode(bag_dir))
-    bp, bq = arm_base_pose(robot)
-    base = _pose(bp, Rotation.from_quat(bq).as_matrix())
-    odom = np.linalg.inv(base) @ _pose(start["t265_pos"], Rotation.from_quat(start["t265_quat"]).as_matrix())
-    tracker0 = odom @ _pose(p0, R0)
-    return ArmCalibration(odom[:3, :3], tracker0[:3, 3], Rotation.from_matrix(tracker0[:3, :3]).as_quat(),
-                          source="simulated rig mount (scene rebuilt from sim_episode.json)")
 
 
 # ------------------------------------------------------------------- config ----
@@ -262,7 +242,7 @@ class Retargeter:
 
     # -------------------------------------------------------------- per episode
     def run(self, glove_deg: np.ndarray, glove_frozen: np.ndarray, pos: np.ndarray, quat: np.ndarray,
-            pose_held: np.ndarray, t_anchor_ns: np.ndarray, calibration: ArmCalibration | None,
+            pose_held: np.ndarray, t_anchor_ns: np.ndarray, calibration: ArmCalibration | CalibrationProvider | None,
             glove_calibration: GloveCalibration | None = None, bag_dir: str | Path | None = None
             ) -> tuple[pd.DataFrame, dict[str, Any]]:
         """Retarget one episode's anchor-aligned samples.
@@ -273,7 +253,8 @@ class Retargeter:
             pos, quat: (N, 3) m and (N, 4) xyzw T265 odometry at the anchors (held rows
                 already filled); pose_held: (N,) bool.
             t_anchor_ns: (N,) int64.
-            calibration: None = sim mount (if ``bag_dir`` holds a sim episode) or home.
+            calibration: a calibration, a provider asked with ``bag_dir`` (module docstring), or
+                None = home.
         Returns:
             (the retargeted table, the report dict).
         """
@@ -291,11 +272,9 @@ class Retargeter:
 
         R = Rotation.from_quat(quat).as_matrix()
         p_cam, R_cam = pos - pos[0], R @ R[0].T  # relative to the first anchor, in {cam}
-        if calibration is None:
-            if bag_dir is not None and (Path(bag_dir) / "sim_episode.json").exists():
-                calibration = sim_calibration(bag_dir, self.robot, pos[0], R[0])
-            else:
-                calibration = self.home_calibration(R[0])
+        if calibration is None or callable(calibration):
+            found = calibration(bag_dir, self.robot, pos[0], R[0]) if calibration and bag_dir is not None else None
+            calibration = ArmCalibration(*found) if found is not None else self.home_calibration(R[0])
         elif calibration.tracker0_pos is None:
             home = self.home_calibration(R[0])
             calibration = ArmCalibration(calibration.R_c2b, home.tracker0_pos, home.tracker0_quat,
@@ -392,7 +371,7 @@ def _glove_at_anchors(table: pd.DataFrame, episode, f: Path) -> tuple[np.ndarray
 def glove_at_anchors(aligned: str | Path, bag_dir: str | Path | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The glove ergonomics the stage uses at each anchor: ``(N, 20)`` deg (NaN rows: no
     glove match) and ``(N,)`` bool frozen (the message repeats its predecessor)."""
-    from dexvitac_lib import bag
+    from dexvitac_lib.io import bag
 
     table, sync_rep, f = _read_aligned(aligned)
     ep = bag.read_episode(bag_dir or sync_rep["bag_dir"], ["glove"])
@@ -401,7 +380,7 @@ def glove_at_anchors(aligned: str | Path, bag_dir: str | Path | None = None) -> 
 
 
 def retarget_episode(aligned: str | Path, bag_dir: str | Path | None = None, robot: str | Retargeter = "inspire_xarm6",
-                     out_dir: str | Path | None = None, *, calibration: ArmCalibration | str | Path | None = None,
+                     out_dir: str | Path | None = None, *, calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibration: GloveCalibration | None = None,
                      config: RetargetConfig = RetargetConfig()) -> dict[str, Any]:
     """Retarget one aligned episode.
@@ -413,13 +392,13 @@ def retarget_episode(aligned: str | Path, bag_dir: str | Path | None = None, rob
         robot: a robot name (ConfigError listing the valid ones) or a :class:`Retargeter`.
         out_dir: where ``retargeted.parquet`` and ``retarget_report.json`` go (default:
             next to ``aligned``).
-        calibration: an :class:`ArmCalibration` or its JSON file; None = the default
-            (module docstring).
+        calibration: an :class:`ArmCalibration`, its JSON file, or a provider (module
+            docstring); None = the home calibration.
         glove_calibration: the operator's glove calibration; None = nominal.
     Returns:
         the report (also written), with ``episode_id``, ``bag_dir``, ``out_dir``.
     """
-    from dexvitac_lib import bag
+    from dexvitac_lib.io import bag
 
     table, sync_rep, f = _read_aligned(aligned)
     if bag_dir is None:
@@ -478,7 +457,7 @@ def _episode_job(args: tuple) -> dict[str, Any]:
 
 def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = None, robot: str = "inspire_xarm6",
                      out_dir: str | Path | None = None, progress: bool = True, *,
-                     calibration: ArmCalibration | str | Path | None = None,
+                     calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibrations: dict[str, GloveCalibration] | None = None,
                      config: RetargetConfig = RetargetConfig(), workers: int = 1) -> dict[str, Any]:
     """Retarget every aligned episode of a session into ``out_dir/<episode_id>/``.
@@ -488,14 +467,15 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         session_dir: the recorded session (default: ``session_dir`` of
             ``aligned_root/session_report.json``).
         robot: a robot name (ConfigError listing the valid ones). out_dir: output root.
-        calibration: one calibration for every episode (file or object), or None.
+        calibration: one calibration for every episode (file or object), a provider asked per
+            episode, or None (home).
         glove_calibrations: operator name -> glove calibration (others nominal).
         workers: episodes in parallel (processes; 1 = here).
     Returns:
         the session report (``out_dir/retarget_report.json``): per episode status and
         counts, ``totals`` of every flag, ``failed`` {episode_id: reason}.
     """
-    from dexvitac_lib.session import load_session
+    from dexvitac_lib.io.session import load_session
 
     get_robot(robot)  # unknown robot: ConfigError listing the valid names, before any work
     root = Path(aligned_root)

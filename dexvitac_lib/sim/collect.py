@@ -2,7 +2,7 @@
 
 ``collect_session`` runs :func:`~dexvitac_lib.sim.rig.run_episode` for each planned
 episode, writes each under ``out_dir/<episode_id>/`` and indexes them in
-``session.json`` (:mod:`dexvitac_lib.session`), failures included.
+``session.json`` (:mod:`dexvitac_lib.io.session`), failures included.
 
 Session timing (for demos/hour, as in the paper's Fig. 7): episodes follow each other on
 one session clock. After each demonstration the operator resets the scene (puts the
@@ -27,9 +27,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import ConfigError
-from ..session import EpisodeRecord, Session
-from .rig import SIM_EPOCH_NS, RigConfig, SimulatedEpisode, simulate_episode, write_episode
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.io.session import EpisodeRecord, Session
+from dexvitac_lib.sim.rig import SIM_EPOCH_NS, RigConfig, SimulatedEpisode, simulate_episode, write_episode
 
 RESET_MEDIAN_S = 4.5
 RESET_SIGMA = 0.35
@@ -41,7 +41,7 @@ _NS = 1_000_000_000
 def task_list(task: str | Sequence[str]) -> list[str]:
     """The tasks a session covers: one name (of ``RECORDABLE``), "all" (the paper's four
     tasks, ``TASKS``) or a list."""
-    from .tasks import RECORDABLE, TASKS
+    from dexvitac_lib.sim.tasks import RECORDABLE, TASKS
 
     names = list(TASKS) if task == "all" else [task] if isinstance(task, str) else list(task)
     unknown = [t for t in names if t not in RECORDABLE]
@@ -86,7 +86,7 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
             Each episode depends on its seed alone and the session writes them in plan
             order, so the session is the same for any number of workers.
     Returns:
-        the saved :class:`~dexvitac_lib.session.Session` (``session.json`` is rewritten
+        the saved :class:`~dexvitac_lib.io.session.Session` (``session.json`` is rewritten
         after every episode, so an interrupted session keeps what it recorded).
     """
     from tqdm import tqdm

@@ -24,14 +24,14 @@ holds the robot still for the denoiser's ``init_frames`` tactile frames (0.5 s),
 a real system does at start-up; the task's statistics start after it.
 
 Observations (``spaces.Dict``), named and in the units of the exported dataset
-(:mod:`dexvitac_lib.dataset_export`):
+(:mod:`dexvitac_lib.dataset.export`):
 
 =============================  ===========  =======  =========================================
 key                            shape        dtype    content
 =============================  ===========  =======  =========================================
 ``observation.images.fisheye`` (H, W, 3)    uint8    wrist fisheye RGB (JPEG round trip, q 90)
 ``observation.tactile``        (5, 8, 16)   float32  pad forces, N, denoised online
-                                                     (:class:`~dexvitac_lib.denoise.StreamingDenoiser`,
+                                                     (:class:`~dexvitac_lib.process.denoise.StreamingDenoiser`,
                                                      the offline Eq. 4 parameters)
 ``observation.state``          (N_arm + 6,) float32  arm joints then hand actuators, rad
                                                      (names :attr:`RobotEnv.state_names`)
@@ -73,12 +73,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..denoise import DenoiseConfig, StreamingDenoiser
-from ..errors import ConfigError, RecordingError
-from ..features import ACTION_LAYOUTS, EE_COLUMNS, FORCE_TARGET_COLUMNS, hand_columns
-from ..streams import FINGERS, TACTILE_SHAPE, FisheyeIntrinsics
-from . import world
-from .robot import AdmittanceConfig, HandServoConfig, RobotPlatform
+from dexvitac_lib.process.denoise import DenoiseConfig, StreamingDenoiser
+from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.io.features import ACTION_LAYOUTS, EE_COLUMNS, FORCE_TARGET_COLUMNS, hand_columns
+from dexvitac_lib.io.streams import FINGERS, TACTILE_SHAPE, FisheyeIntrinsics
+from dexvitac_lib.sim import world
+from dexvitac_lib.sim.robot import AdmittanceConfig, HandServoConfig, RobotPlatform
 
 LAYOUTS = tuple(ACTION_LAYOUTS)
 EE_NAMES, FORCE_TARGET_NAMES = EE_COLUMNS, FORCE_TARGET_COLUMNS
@@ -137,8 +137,8 @@ class EnvConfig:
     scene: dict[str, Any] | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        from ..retarget.robots import get_robot
-        from .tasks import TASKS
+        from dexvitac_lib.bodies.robots import get_robot
+        from dexvitac_lib.sim.tasks import TASKS
 
         if self.task not in TASKS:
             raise ConfigError(f"EnvConfig.task {self.task!r} unknown; known: {sorted(TASKS)}")
@@ -198,12 +198,12 @@ class RobotEnv(gym.Env):
     metadata = {"render_modes": [], "render_fps": 60}
 
     def __init__(self, config: EnvConfig | None = None):
-        from ..retarget.robots import get_robot
+        from dexvitac_lib.bodies.robots import get_robot
 
         self.config = config or EnvConfig()
         robot = get_robot(self.config.robot)
         spec = robot.hand()
-        from ..retarget.handmodel import HandKinematics
+        from dexvitac_lib.bodies.handmodel import HandKinematics
 
         kin = HandKinematics(spec)
         self.actuators = tuple(spec.actuators)
@@ -254,7 +254,7 @@ class RobotEnv(gym.Env):
         Returns:
             (observation, info).
         """
-        from .rig import _jsonable, _make_task, _rng
+        from dexvitac_lib.sim.rig import _jsonable, _make_task, _rng
 
         super().reset(seed=seed)
         cfg = self.config
@@ -262,7 +262,7 @@ class RobotEnv(gym.Env):
         self._resets += 1
         self._close_world()
         if cfg.scene is not None and scene_seed == cfg.seed:
-            from .tasks.base import Task
+            from dexvitac_lib.sim.tasks.base import Task
 
             task = Task.from_scene(cfg.scene)  # the recorded scene itself (hidden parameters, placements)
         else:
@@ -270,7 +270,7 @@ class RobotEnv(gym.Env):
         if cfg.scene is None and cfg.expect_hidden is not None and scene_seed == cfg.seed and _jsonable(task.hidden) != cfg.expect_hidden:
             raise RecordingError(SIDECAR_FILE, f"the {cfg.task} scene rebuilt from seed {scene_seed} has hidden "
                                                f"parameters {task.hidden}, the recording {cfg.expect_hidden}")
-        from ..retarget.handmodel import MIN_SOLVER_ITERATIONS
+        from dexvitac_lib.bodies.handmodel import MIN_SOLVER_ITERATIONS
 
         self.client = c = world.connect(solver_iterations=MIN_SOLVER_ITERATIONS)
         task.build(c, None)

@@ -1,7 +1,7 @@
 """The simulated first-person fisheye camera (GoPro + Max Lens Mod, 177 deg).
 
 Lens model: Kannala-Brandt, exactly as OpenCV's ``cv2.fisheye`` (see
-:class:`dexvitac_lib.streams.FisheyeIntrinsics`). Camera frame (OpenCV): +z optical axis,
+:class:`dexvitac_lib.io.streams.FisheyeIntrinsics`). Camera frame (OpenCV): +z optical axis,
 +x right, +y down in the image.
 
 A perspective renderer cannot show a 177 deg field of view, so :class:`FisheyeCamera`
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..errors import ConfigError
-from ..streams import CAMERA_FOV_DEG, SIM_CAMERA_SIZE, FisheyeIntrinsics
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.io.streams import CAMERA_FOV_DEG, SIM_CAMERA_SIZE, FisheyeIntrinsics
 
 _NEWTON_ITERS = 12
 

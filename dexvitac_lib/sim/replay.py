@@ -54,9 +54,9 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-from ..errors import ConfigError, RecordingError
-from ..parallel import map_episodes
-from . import world
+from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.sim import world
 
 SIDECAR_FILE = "sim_episode.json"
 RETARGETED_FILE = "retargeted.parquet"
@@ -88,7 +88,7 @@ def episode_task(meta: dict[str, Any], path: str | Path = SIDECAR_FILE):
     parameters, same object poses. Raises RecordingError if the hidden parameters differ
     from the sidecar's (the task code changed since the recording)."""
     # the rig's own task constructor and seed split, so that the scene is the recorded one
-    from .rig import _make_task, _rng, _jsonable
+    from dexvitac_lib.sim.rig import _make_task, _rng, _jsonable
 
     task = _make_task(meta["task"], _rng(int(meta["seed"]), "task"), meta["operator"])
     if _jsonable(task.hidden) != meta["hidden"]:
@@ -102,7 +102,7 @@ def human_start_pose(meta: dict[str, Any]) -> dict[str, np.ndarray]:
     ``wrist_quat``, ``t265_pos``, ``t265_quat`` (the T265 at the start of the episode,
     i.e. its odometry frame). Rebuilds the scene with the human hand and its
     demonstrator's plan, as the rig did."""
-    from .human_hand import HandParams, HumanHand
+    from dexvitac_lib.bodies.human_hand import HandParams, HumanHand
 
     task = episode_task(meta)
     client = world.connect()
@@ -114,6 +114,38 @@ def human_start_pose(meta: dict[str, Any]) -> dict[str, np.ndarray]:
     finally:
         world.disconnect(client)
     return {"wrist_pos": wp, "wrist_quat": wq, "t265_pos": tp, "t265_quat": tq}
+
+
+def sim_mount_calibration(bag_dir: str | Path, robot, p0: np.ndarray, R0: np.ndarray):
+    """The simulated rig's exact arm calibration for one episode, or None for an episode
+    without ``sim_episode.json`` (a real recording): the T265's start pose in the scene
+    (rebuilt from the sidecar) expressed in the arm base frame of ``sim.robot.ARM_BASE_POSE``.
+
+    Args:
+        robot: a RobotConfig. p0 (3,) m, R0 (3, 3): the odometry pose at the first anchor.
+    Returns:
+        (R_c2b (3, 3), tracker0_pos (3,) m, tracker0_quat (4,) xyzw, source) — the fields of
+        ``retarget.stage.ArmCalibration`` — or None.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from dexvitac_lib.sim.robot import arm_base_pose
+
+    if not (Path(bag_dir) / SIDECAR_FILE).exists():
+        return None
+
+    def pose(pos, R) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, pos
+        return T
+
+    start = human_start_pose(load_sim_episode(bag_dir))
+    bp, bq = arm_base_pose(robot)
+    odom = np.linalg.inv(pose(bp, Rotation.from_quat(bq).as_matrix())) @ pose(
+        start["t265_pos"], Rotation.from_quat(start["t265_quat"]).as_matrix())
+    tracker0 = odom @ pose(p0, R0)
+    return (odom[:3, :3], tracker0[:3, 3], Rotation.from_matrix(tracker0[:3, :3]).as_quat(),
+            "simulated rig mount (scene rebuilt from sim_episode.json)")
 
 
 # ------------------------------------------------------------------- replay ----
@@ -138,7 +170,7 @@ def _trajectory(df: pd.DataFrame, prefix: str, f: Path) -> np.ndarray:
 def human_force_targets(denoised: str | Path, n: int) -> np.ndarray:
     """(n, 5) N: the human's per-pad normal force (the denoised taxels' sum per pad) of an
     episode's ``denoised.npz`` (the dir or the file), one row per retargeted anchor."""
-    from ..denoise import DENOISED_FILE, read_denoised
+    from dexvitac_lib.process.denoise import DENOISED_FILE, read_denoised
 
     d = Path(denoised)
     d = d.parent if d.name == DENOISED_FILE else d
@@ -178,7 +210,7 @@ def replay_episode(retargeted: str | Path, bag_dir: str | Path, *, robot: str | 
         "duration_s", "steps" (physics steps), "track_err_deg" (mean |arm joint - target|),
         "peak_pad_n" (5,), "wall_s"[, "trace"]}.
     """
-    from .env import EnvConfig, RobotEnv
+    from dexvitac_lib.sim.env import EnvConfig, RobotEnv
 
     wall0 = time.perf_counter()
     df, f = _read_retargeted(retargeted)
@@ -273,7 +305,7 @@ def replay_session(retarget_root: str | Path, session_dir: str | Path, *, robot:
         {"episodes": [per-episode results or errors], "per_task": {task: {"episodes",
         "robot_success", "human_success"}}, "robot"}.
     """
-    from ..session import load_session
+    from dexvitac_lib.io.session import load_session
 
     sess = load_session(session_dir)
     root = Path(retarget_root)
@@ -307,7 +339,7 @@ def ablation_variants() -> dict[str, tuple[str, dict[str, Any]]]:
     """The replay ablation: name -> (layout, controllers). ``stiff`` is the platform
     before this work (stiff hand servo and arm); then each mechanism alone, both, and
     both with force-target actions."""
-    from .robot import AdmittanceConfig, HandServoConfig
+    from dexvitac_lib.sim.robot import AdmittanceConfig, HandServoConfig
 
     fl, adm = HandServoConfig(), AdmittanceConfig()
     return {
@@ -339,8 +371,8 @@ def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = N
     """
     from tqdm.auto import tqdm
 
-    from ..dataset_export import processed_layout
-    from ..session import load_session
+    from dexvitac_lib.process.layout import processed_layout
+    from dexvitac_lib.io.session import load_session
 
     layout = processed_layout(processed)
     sess = load_session(layout.session_dir)

@@ -39,20 +39,18 @@ import numpy as np
 import pandas as pd
 import pybullet as p
 
-from .. import record, truth
-from ..drivers.base import Source
-from ..errors import ConfigError, RecordingError
-from ..streams import STREAM_NAMES, STREAMS, TACTILE_SAMPLE_HZ, FisheyeIntrinsics, Sample
-from . import world
-from .fisheye import FisheyeCamera
-from .human_hand import HandParams, HumanHand
-from .sensors import (
-    DEFAULT_CLOCKS, ClockConfig, GloveCalibration, GloveConfig, GloveModel, SensorClock, Stamps,
-    T265Config, T265Model,
-)
-from .tactile import HandPads, TactileSensorConfig, TactileSensorModel
-from .tasks import RECORDABLE
-from .tasks.base import OPERATORS
+from dexvitac_lib.io import record, truth
+from dexvitac_lib.io.drivers.base import Source
+from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.io.streams import STREAM_NAMES, STREAMS, TACTILE_SAMPLE_HZ, FisheyeIntrinsics, Sample
+from dexvitac_lib.sim import world
+from dexvitac_lib.sim.fisheye import FisheyeCamera
+from dexvitac_lib.bodies.human_hand import HandParams, HumanHand
+from dexvitac_lib.sim.sensors import (DEFAULT_CLOCKS, ClockConfig, GloveConfig, GloveModel, SensorClock, Stamps, T265Config, T265Model)
+from dexvitac_lib.bodies.glove import GloveCalibration
+from dexvitac_lib.sim.tactile import HandPads, TactileSensorConfig, TactileSensorModel
+from dexvitac_lib.sim.tasks import RECORDABLE
+from dexvitac_lib.sim.tasks.base import OPERATORS
 
 _NS = 1_000_000_000
 SIM_EPOCH_NS = 1_767_258_000 * _NS
@@ -274,7 +272,7 @@ def simulate_episode(task_name: str, seed: int, *, camera: bool = True, camera_s
     ergo, _held = glove_model.measure(np.array(sim.glove_q).reshape(-1, 20), stamps["glove"].t_true_ns)
     odo = T265Model(cfg.t265, _rng(seed, "pose")).measure(
         np.array(sim.pose_pos).reshape(-1, 3), np.array(sim.pose_quat).reshape(-1, 4), stamps["pose"].t_true_ns)
-    from .. import __version__
+    from dexvitac_lib import __version__
 
     scene = {**task.scene(), "start": _jsonable(start), "library_version": __version__,
              "pybullet_api_version": int(p.getAPIVersion())}
@@ -476,7 +474,7 @@ def rebuild_scene(sim_episode: str | Path | dict, client: int, hand=None, *, bli
         hand: a HumanHand in ``client`` (None: the scene only, e.g. for a robot).
         blind: build the blind demonstrator (see ``Task``).
     """
-    from .tasks.base import Task
+    from dexvitac_lib.sim.tasks.base import Task
 
     scene = sim_episode if isinstance(sim_episode, dict) and "objects" in sim_episode \
         else scene_from_episode(sim_episode)

@@ -6,7 +6,7 @@ below the wrist, in the same task scenes as the human rig.
   area), its revolute joints position-controlled with torque limits (4x the URDF efforts:
   a stiff industrial servo), optionally compliant through the admittance below.
   Panda's own gripper links stay in the URDF but are hidden and never collide.
-- Hand: :class:`~dexvitac_lib.retarget.handmodel.SimHand` with a free base held on the
+- Hand: :class:`~dexvitac_lib.bodies.handmodel.SimHand` with a free base held on the
   flange by a fixed constraint (``RobotConfig.mount_pos/quat``). Its couplings are gear
   constraints, so the world needs ``solver_iterations >= MIN_SOLVER_ITERATIONS`` (150).
   Its pads are made compliant like the human pads (contact stiffness / damping of
@@ -48,12 +48,12 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 
-from ..errors import ConfigError
-from ..retarget.handmodel import HandKinematics, SimHand
-from ..retarget.robots import RobotConfig, get_robot
-from ..streams import FINGERS, TACTILE_FRAME_HZ, FisheyeIntrinsics, Sample
-from .human_hand import HAND_COLLISION_GROUP, HandParams
-from .tactile import TactileSensorConfig, TactileSensorModel, pad_pressure
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.bodies.handmodel import HandKinematics, SimHand
+from dexvitac_lib.bodies.robots import RobotConfig, get_robot
+from dexvitac_lib.io.streams import FINGERS, TACTILE_FRAME_HZ, FisheyeIntrinsics, Sample
+from dexvitac_lib.bodies.human_hand import HAND_COLLISION_GROUP, HandParams
+from dexvitac_lib.sim.tactile import TactileSensorConfig, TactileSensorModel, pad_pressure
 
 ARM_COLLISION_GROUP = 0x80
 """Collision group of the arm's links (they collide with the scene, never with the hand)."""
@@ -307,7 +307,7 @@ class RobotPlatform:
         self.intrinsics = camera
         self._camera = None
         if camera is not None:
-            from .fisheye import FisheyeCamera
+            from dexvitac_lib.sim.fisheye import FisheyeCamera
 
             self._camera = FisheyeCamera(camera)
         self.board = TactileSensorModel(tactile or TactileSensorConfig(), rng or np.random.default_rng(0))
@@ -492,7 +492,7 @@ class RobotPlatform:
         (4,) xyzw), solved in a kinematic shadow arm warm-started from ``q0`` (default: the
         current joints). Returns the ``retarget.arm.ArmIKResult`` of that one target."""
         if self._ik is None:
-            from ..retarget.arm import ArmIK
+            from dexvitac_lib.bodies.arm_ik import ArmIK
 
             self._ik_client = p.connect(p.DIRECT)
             self._ik = ArmIK(self._ik_client, self.robot.arm_urdf, self.robot.ee_link)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pybullet as p
 
-from ..errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 GRAVITY_M_S2 = 9.81
 SOLVER_ITERATIONS = 30

@@ -37,11 +37,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import ConfigError, DexViTacError
-from ..models.checkpoint import load_checkpoint, load_into, save_checkpoint
-from ..models.contrastive import Temperature, pretraining_loss
-from ..models.encoders import TouchEncoder, TouchEncoderConfig, mlp, save_touch_encoder
-from .pretrain_data import PretrainData
+from dexvitac_lib.errors import ConfigError, DexViTacError
+from dexvitac_lib.models.checkpoint import load_checkpoint, load_into, save_checkpoint
+from dexvitac_lib.models.contrastive import Temperature, pretraining_loss
+from dexvitac_lib.models.encoders import TouchEncoder, TouchEncoderConfig, mlp, save_touch_encoder
+from dexvitac_lib.train.pretrain_data import PretrainData
 
 PRESETS: dict[str, dict[str, Any]] = {
     "full": {"use_kinematics": True, "lam": 0.5},        # the paper's method
@@ -216,7 +216,7 @@ def _load_head(model: PretrainModel, tensors: dict[str, torch.Tensor], path: Pat
 
 def _load_dir(folder: Path, model: PretrainModel, opt: torch.optim.Optimizer, gen: torch.Generator) -> dict[str, Any]:
     """Restore model, optimizer and sampler RNG from ``folder``; returns the train state (step, history...)."""
-    from ..models.encoders import TOUCH_CKPT
+    from dexvitac_lib.models.encoders import TOUCH_CKPT
 
     touch, _ = load_checkpoint(folder, TOUCH_CKPT)
     load_into(model.touch, touch, folder / f"{TOUCH_CKPT}.safetensors")
@@ -256,7 +256,7 @@ def train_touch(data: PretrainData, visual: torch.Tensor, out: str | Path, cfg: 
     """
     from tqdm.auto import tqdm
 
-    from ..dataset_loader import split_episodes
+    from dexvitac_lib.dataset.loader import split_episodes
 
     out = Path(out)
     if visual.shape[0] != len(data):
@@ -352,8 +352,8 @@ def train_touch(data: PretrainData, visual: torch.Tensor, out: str | Path, cfg: 
 
 def build_anchor(dataset: str | Path, out: str | Path, cfg: PretrainConfig, progress: bool = True):
     """The frozen visual encoder of ``cfg``: given weights, or fisheye_cnn trained into ``out/vision``."""
-    from ..models.vision import build_visual_encoder
-    from .pretrain_vision import VisionPretrainConfig, pretrain_vision
+    from dexvitac_lib.models.vision import build_visual_encoder
+    from dexvitac_lib.train.pretrain_vision import VisionPretrainConfig, pretrain_vision
 
     weights = cfg.visual_weights
     if weights is None and cfg.visual == "fisheye_cnn":
@@ -372,8 +372,8 @@ def pretrain(dataset: str | Path, out: str | Path, cfg: PretrainConfig | None = 
     cache_dir: where the visual features are cached (default ``<dataset>/cache``).
     The pretrained encoder for ACT: ``load_touch_encoder(out / "best")``.
     """
-    from ..models.feature_cache import cached_visual_features, dataset_fingerprint
-    from .pretrain_data import load_pretrain_data
+    from dexvitac_lib.models.feature_cache import cached_visual_features, dataset_fingerprint
+    from dexvitac_lib.train.pretrain_data import load_pretrain_data
 
     cfg = cfg or PretrainConfig()
     data = load_pretrain_data(dataset, cfg.hand_source)
@@ -392,7 +392,7 @@ def with_overrides(cfg: PretrainConfig, **kw: Any) -> PretrainConfig:
 def load_pretrained(folder: str | Path) -> tuple[PretrainModel, dict[str, Any]]:
     """The model of a ``DIR/best`` or ``DIR/last`` folder (eval mode) and its metadata
     (config, hand_names, hand_source, hand_scale)."""
-    from ..models.encoders import load_touch_encoder
+    from dexvitac_lib.models.encoders import load_touch_encoder
 
     folder = Path(folder)
     touch = load_touch_encoder(folder)

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..dataset_export import INFO_PATH, PROVENANCE_PATH, TASKS_PATH
-from ..dataset_loader import read_episodes, read_frames, read_info
-from ..errors import ConfigError, RecordingError
-from ..streams import TACTILE_SHAPE
+from dexvitac_lib.dataset.export import INFO_PATH, PROVENANCE_PATH, TASKS_PATH
+from dexvitac_lib.dataset.loader import read_episodes, read_frames, read_info
+from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.io.streams import TACTILE_SHAPE
 
 TACTILE_KEY = "observation.tactile"
 STATE_KEY = "observation.state"

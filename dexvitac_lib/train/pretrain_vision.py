@@ -21,11 +21,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..dataset_loader import read_episodes, read_info, read_video_frames, split_episodes
-from ..dataset_export import IMAGE_KEY
-from ..errors import ConfigError
-from ..models.contrastive import info_nce
-from ..models.vision import FisheyeCNN, FisheyeCNNConfig, save_visual_encoder
+from dexvitac_lib.dataset.loader import read_episodes, read_info, read_video_frames, split_episodes
+from dexvitac_lib.dataset.export import IMAGE_KEY
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.models.contrastive import info_nce
+from dexvitac_lib.models.vision import FisheyeCNN, FisheyeCNNConfig, save_visual_encoder
 
 
 @dataclass(frozen=True)

@@ -29,12 +29,12 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..dataset_loader import read_episodes, read_frames, read_info, read_stats, split_episodes
-from ..errors import ConfigError
-from ..models.act.configuration import VISUAL_FEATURES_KEY, ACTConfig, config_diff
-from ..models.act.modeling import ACTPolicy, load_policy, masked_chunk_loss, save_policy
-from ..models.act.processor import Normalizer
-from ..models.checkpoint import load_checkpoint, save_checkpoint
+from dexvitac_lib.dataset.loader import read_episodes, read_frames, read_info, read_stats, split_episodes
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.models.act.configuration import VISUAL_FEATURES_KEY, ACTConfig, config_diff
+from dexvitac_lib.models.act.modeling import ACTPolicy, load_policy, masked_chunk_loss, save_policy
+from dexvitac_lib.models.act.processor import Normalizer
+from dexvitac_lib.models.checkpoint import load_checkpoint, save_checkpoint
 
 TRAIN_STATE = "train_state"
 HISTORY_FILE = "history.json"
@@ -174,7 +174,7 @@ class Dist:
 
 def init_distributed() -> Dist:
     """Join the torchrun process group when launched by it (WORLD_SIZE > 1)."""
-    from ..device import torch_device
+    from dexvitac_lib.device import torch_device
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     device = torch_device()
@@ -211,7 +211,7 @@ def _load_train_state(folder: Path, opt: torch.optim.Optimizer) -> dict[str, Any
 
 def build_policy(cfg: ACTConfig, pretrained: str | Path | None, seed: int) -> ACTPolicy:
     """A fresh policy (seeded init); variants b3 / full take the touch encoder saved in ``pretrained``."""
-    from ..models.encoders import load_touch_encoder
+    from dexvitac_lib.models.encoders import load_touch_encoder
 
     torch.manual_seed(seed)
     if cfg.needs_pretrained and pretrained is None:
@@ -224,7 +224,7 @@ def build_policy(cfg: ACTConfig, pretrained: str | Path | None, seed: int) -> AC
 
 def touch_config_of(pretrained: str | Path):
     """The TouchEncoderConfig stored beside a pretrained encoder."""
-    from ..models.encoders import TOUCH_CKPT, TouchEncoderConfig
+    from dexvitac_lib.models.encoders import TOUCH_CKPT, TouchEncoderConfig
 
     _, config = load_checkpoint(pretrained, TOUCH_CKPT)
     return TouchEncoderConfig.from_dict(config["touch_encoder"])
@@ -440,8 +440,8 @@ def load_visual_features(path: str | Path) -> torch.Tensor:
 def dataset_visual_features(dataset: str | Path, encoder: str = "fisheye_cnn") -> tuple[torch.Tensor, str]:
     """The frozen visual encoder's cached features of every frame, and its fingerprint."""
     try:
-        from ..models.feature_cache import cached_visual_features
-        from ..models.vision import build_visual_encoder
+        from dexvitac_lib.models.feature_cache import cached_visual_features
+        from dexvitac_lib.models.vision import build_visual_encoder
     except ImportError:
         raise ConfigError("the visual encoder (dexvitac_lib/models/vision.py) is not in this checkout: "
                           "pass --visual-features FILE (a (total_frames, D) safetensors tensor 'features')") from None
@@ -451,7 +451,7 @@ def dataset_visual_features(dataset: str | Path, encoder: str = "fisheye_cnn") -
 
 def policy_config_from_args(args) -> ACTConfig:
     """The ACTConfig the CLI arguments describe."""
-    from ..models.act.configuration import paper_config, tiny_config
+    from dexvitac_lib.models.act.configuration import paper_config, tiny_config
 
     preset = {"default": ACTConfig, "paper": paper_config, "tiny": tiny_config}[args.size]
     kw: dict[str, Any] = {"variant": args.policy, "loss": args.loss, "freeze_touch": args.freeze_touch,

@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/ helpers
 from dataset_fixtures import make_processed  # noqa: E402
 
-from dexvitac_lib import dataset_export as dx  # noqa: E402
+from dexvitac_lib.dataset import export as dx  # noqa: E402
 from dexvitac_lib.models.act import ACTConfig, paper_config  # noqa: E402
 from dexvitac_lib.models.act.modeling import count_parameters  # noqa: E402
 from dexvitac_lib.models.encoders import TouchEncoder  # noqa: E402

@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from dexvitac_lib.streams import CAMERA_INFO_TOPIC, STREAMS
+from dexvitac_lib.io.streams import CAMERA_INFO_TOPIC, STREAMS
 
 pytestmark = pytest.mark.benchmarks
 

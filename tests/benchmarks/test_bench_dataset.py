@@ -18,7 +18,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/ helpers
 from dataset_fixtures import make_processed  # noqa: E402
 
-from dexvitac_lib import dataset_export as dx, dataset_loader as dl  # noqa: E402
+from dexvitac_lib.dataset import export as dx, loader as dl  # noqa: E402
 
 pytestmark = pytest.mark.benchmarks
 EPISODES, DURATION_S, SIZE = 4, 5.0, (224, 224)

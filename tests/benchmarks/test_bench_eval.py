@@ -73,7 +73,7 @@ def test_rollout_speed_and_time_shares(capsys):
 
     torch.set_num_threads(1)  # per core
 
-    from dexvitac_lib.denoise import StreamingDenoiser
+    from dexvitac_lib.process.denoise import StreamingDenoiser
     from dexvitac_lib.eval.rollout import HoldPolicy, RolloutConfig, Trial, run_rollout
     from dexvitac_lib.sim import env as env_mod
     from dexvitac_lib.sim import robot as robot_mod

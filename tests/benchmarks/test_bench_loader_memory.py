@@ -43,7 +43,7 @@ def status_kb():
     return out
 
 import torch
-from dexvitac_lib import dataset_loader as dl
+from dexvitac_lib.dataset import loader as dl
 torch.set_num_threads(1)
 base = status_kb()
 peak = dict(base)
@@ -96,7 +96,7 @@ def tile_dataset(src: Path, k: int, dst: Path) -> Path:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from dexvitac_lib import dataset_export as dx
+    from dexvitac_lib.dataset import export as dx
 
     info = json.loads((src / dx.INFO_PATH).read_text())
     n, e = info["total_frames"], info["total_episodes"]

@@ -13,10 +13,10 @@ import time
 
 import pytest
 
-from dexvitac_lib.bag import read_episode
-from dexvitac_lib.drivers.synthetic import SyntheticSource
-from dexvitac_lib.record import Recorder, ScaledClock
-from dexvitac_lib.streams import STREAM_NAMES, STREAMS, FisheyeIntrinsics
+from dexvitac_lib.io.bag import read_episode
+from dexvitac_lib.testing.synthetic_source import SyntheticSource
+from dexvitac_lib.io.record import Recorder, ScaledClock
+from dexvitac_lib.io.streams import STREAM_NAMES, STREAMS, FisheyeIntrinsics
 
 DURATION_S = 600.0
 SPEED = float(os.environ.get("DEXVITAC_BENCH_SPEED", "20"))

@@ -22,10 +22,10 @@ import time
 import numpy as np
 import pytest
 
-from dexvitac_lib.retarget.allegro import build_allegro_spec
-from dexvitac_lib.retarget.handmodel import HandKinematics, write_urdf
+from dexvitac_lib.bodies.allegro import build_allegro_spec
+from dexvitac_lib.bodies.handmodel import HandKinematics, write_urdf
 from dexvitac_lib.retarget.ik import HandRetargeter
-from dexvitac_lib.retarget.inspire import build_inspire_spec
+from dexvitac_lib.bodies.inspire import build_inspire_spec
 
 N_FRAMES = 1200
 REPEATS = 3

@@ -11,15 +11,14 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pybullet as p
 import pytest
 
 from dexvitac_lib.retarget.human import f_h, human_kinematics
 from dexvitac_lib.retarget.ik import human_to_robot_targets
 from dexvitac_lib.retarget.stage import Retargeter
 from dexvitac_lib.sim import world
-from dexvitac_lib.sim.human_hand import JOINT_LIMITS_RAD, HandParams, HumanHand
-from dexvitac_lib.streams import FINGERS
+from dexvitac_lib.bodies.human_hand import JOINT_LIMITS_RAD, HandParams, HumanHand
+from dexvitac_lib.io.streams import FINGERS
 
 pytestmark = pytest.mark.benchmarks
 

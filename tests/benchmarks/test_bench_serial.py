@@ -7,17 +7,8 @@ import time
 
 import pytest
 
-from dexvitac_lib.drivers.tactile_serial import (
-    FRAME_SIZE,
-    FrameParser,
-    TactileSerialSimulator,
-    TactileSerialSource,
-    corrupt,
-    crc16_modbus,
-    encode_frame,
-    synthetic_frames,
-)
-from dexvitac_lib.streams import TACTILE_FRAME_HZ
+from dexvitac_lib.io.drivers.tactile_serial import (FRAME_SIZE, FrameParser, TactileSerialSimulator, TactileSerialSource, corrupt, crc16_modbus, encode_frame, synthetic_frames)
+from dexvitac_lib.io.streams import TACTILE_FRAME_HZ
 
 pytestmark = pytest.mark.benchmarks
 

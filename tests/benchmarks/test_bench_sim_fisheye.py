@@ -9,9 +9,9 @@ import pytest
 
 from dexvitac_lib.sim import world
 from dexvitac_lib.sim.fisheye import FisheyeCamera
-from dexvitac_lib.sim.human_hand import HumanHand
+from dexvitac_lib.bodies.human_hand import HumanHand
 from dexvitac_lib.sim.tasks import TASKS
-from dexvitac_lib.streams import FisheyeIntrinsics
+from dexvitac_lib.io.streams import FisheyeIntrinsics
 
 
 @pytest.mark.benchmarks

@@ -10,9 +10,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dexvitac_lib.sim import world
-from dexvitac_lib.sim.human_hand import HumanHand
-from dexvitac_lib.sim.tactile import HandPads, PadGeometry, TactileSensorConfig, TactileSensorModel, hand_pressure
-from dexvitac_lib.streams import FINGERS, TACTILE_SHAPE
+from dexvitac_lib.bodies.human_hand import HumanHand
+from dexvitac_lib.sim.tactile import HandPads, TactileSensorConfig, TactileSensorModel, hand_pressure
+from dexvitac_lib.bodies.pads import PadGeometry
+from dexvitac_lib.io.streams import FINGERS, TACTILE_SHAPE
 
 
 def _per_call_us(fn, n: int) -> float:

@@ -12,7 +12,7 @@ import pybullet as p
 import pytest
 
 from dexvitac_lib.sim import world
-from dexvitac_lib.sim.human_hand import HumanHand
+from dexvitac_lib.bodies.human_hand import HumanHand
 from dexvitac_lib.sim.tasks import TASKS
 from dexvitac_lib.sim.tasks.base import true_touch
 

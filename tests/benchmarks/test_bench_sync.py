@@ -13,8 +13,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dexvitac_lib import denoise, sync
-from dexvitac_lib.streams import STREAMS
+from dexvitac_lib.process import denoise, sync
+from dexvitac_lib.io.streams import STREAMS
+from dexvitac_lib.testing import synthetic
 
 pytestmark = pytest.mark.benchmarks
 TOL = sync.SyncConfig().default_tolerance_ns
@@ -55,7 +56,7 @@ def _best(fn, repeat=3):
 
 
 def test_bench_one_hour_of_stamps():
-    ep, _, _ = sync.synthetic_episode(3600.0, seed=0, fields=False)
+    ep, _, _ = synthetic.synthetic_episode(3600.0, seed=0, fields=False)
     anchors = np.sort(ep["tactile"].host_ns)
     n_msgs = sum(len(a) for a in ep.streams.values())
     print(f"\none hour synthetic: {anchors.size} anchors, {n_msgs} messages in 4 streams")
@@ -90,8 +91,8 @@ def test_bench_one_hour_of_stamps():
 
 
 def _bag_of(ep, bag_dir):
-    from dexvitac_lib import bag
-    from dexvitac_lib.streams import Sample
+    from dexvitac_lib.io import bag
+    from dexvitac_lib.io.streams import Sample
 
     samples = []
     for name, arr in ep.streams.items():
@@ -105,11 +106,11 @@ def _bag_of(ep, bag_dir):
 
 
 def test_bench_end_to_end_episode(tmp_path):
-    bag = pytest.importorskip("dexvitac_lib.bag")
+    bag = pytest.importorskip("dexvitac_lib.io.bag")
     duration = 20.0
-    ep, truth, _ = sync.synthetic_episode(duration, seed=1, images=True)
+    ep, truth, _ = synthetic.synthetic_episode(duration, seed=1, images=True)
     _bag_of(ep, tmp_path / "ep")
-    from dexvitac_lib import quality
+    from dexvitac_lib.process import quality
 
     t = {}
     t0 = time.perf_counter()

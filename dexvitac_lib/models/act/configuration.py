@@ -22,8 +22,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from ...errors import ConfigError
-from ..encoders import TouchEncoderConfig
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.models.encoders import TouchEncoderConfig
 
 VARIANTS = ("b1", "b2", "b3", "full")
 PRETRAINED_VARIANTS = ("b3", "full")

@@ -31,10 +31,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...errors import ConfigError
-from ..encoders import TouchEncoder, mlp
-from .configuration import VISUAL_FEATURES_KEY, ACTConfig, config_diff
-from .processor import STATE_KEY, Normalizer
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.models.encoders import TouchEncoder, mlp
+from dexvitac_lib.models.act.configuration import VISUAL_FEATURES_KEY, ACTConfig, config_diff
+from dexvitac_lib.models.act.processor import STATE_KEY, Normalizer
 
 IMAGE_KEY = "observation.images.fisheye"
 TACTILE_KEY = "observation.tactile"
@@ -314,7 +314,7 @@ def with_inference(policy: ACTPolicy, temporal_ensemble_coeff: float | None, n_a
 # =========================================================================== checkpoints
 def save_policy(policy: ACTPolicy, folder: str | Path, metadata: dict | None = None) -> Path:
     """``folder/policy.safetensors`` (weights + normalisation stats) + ``policy.json`` (config)."""
-    from ..checkpoint import save_checkpoint
+    from dexvitac_lib.models.checkpoint import save_checkpoint
 
     return save_checkpoint(policy.state_dict(), folder, POLICY_CKPT,
                            {"act": policy.cfg.to_dict(), "metadata": metadata or {}})
@@ -323,7 +323,7 @@ def save_policy(policy: ACTPolicy, folder: str | Path, metadata: dict | None = N
 def load_policy(folder: str | Path, expect: ACTConfig | None = None) -> ACTPolicy:
     """Rebuild a policy from :func:`save_policy`'s folder; with ``expect``, refuse a
     checkpoint of another config, listing the differences."""
-    from ..checkpoint import load_checkpoint, load_into
+    from dexvitac_lib.models.checkpoint import load_checkpoint, load_into
 
     tensors, config = load_checkpoint(folder, POLICY_CKPT)
     if "act" not in config:

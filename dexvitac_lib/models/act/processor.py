@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 NORM_EPS = 1e-8
 STATE_KEY = "observation.state"
@@ -35,7 +35,7 @@ class Normalizer(nn.Module):
     """Mean/std normalisation of the state and of the concatenated action features.
 
     Buffers: state_mean/state_std (S,), action_mean/action_std (A,). Built from the stats
-    dict of :func:`dexvitac_lib.dataset_loader.read_stats` (or zeros/ones, to be filled by a
+    dict of :func:`dexvitac_lib.dataset.loader.read_stats` (or zeros/ones, to be filled by a
     checkpoint load).
     """
 

@@ -7,12 +7,12 @@ session means ``TASKS`` only.
 """
 from __future__ import annotations
 
-from .base import OPERATORS, HandCommand, Operator, Task
-from .calibration import Calibration
-from .erasing import Erasing
-from .fruit import Fruit
-from .insertion import Insertion
-from .pipetting import Pipetting
+from dexvitac_lib.sim.tasks.base import OPERATORS, HandCommand, Operator, Task
+from dexvitac_lib.sim.tasks.calibration import Calibration
+from dexvitac_lib.sim.tasks.erasing import Erasing
+from dexvitac_lib.sim.tasks.fruit import Fruit
+from dexvitac_lib.sim.tasks.insertion import Insertion
+from dexvitac_lib.sim.tasks.pipetting import Pipetting
 
 TASKS: dict[str, type[Task]] = {t.name: t for t in (Pipetting, Erasing, Insertion, Fruit)}
 RECORDABLE: dict[str, type[Task]] = {**TASKS, Calibration.name: Calibration}

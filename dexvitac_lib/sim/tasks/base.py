@@ -30,8 +30,8 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 import pybullet as p
 
-from ...errors import ConfigError
-from ...streams import N_FINGERS
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.io.streams import N_FINGERS
 
 TABLE_TOP_Z = 0.0
 """World height of the table top (m)."""
@@ -206,7 +206,7 @@ class Task(ABC):
         Raises:
             ConfigError: unknown task, or a scene that lacks a key.
         """
-        from . import TASKS
+        TASKS = {c.name: c for c in _subclasses(Task) if c.name}  # every task class (the package imports them all)
 
         missing = [k for k in ("task", "operator_style", "nominal_duration_s", "options", "hidden", "objects")
                    if k not in scene]
@@ -479,7 +479,7 @@ class ForceRegulator:
 
 # --------------------------------------------------------------------------- hand postures
 def _curl(q: np.ndarray, finger: str, mcp: float, pip: float, dip: float) -> None:
-    from ..human_hand import HUMAN_JOINTS
+    from dexvitac_lib.bodies.human_hand import HUMAN_JOINTS
 
     q[HUMAN_JOINTS.index(f"{finger}_mcp_flex")] = mcp
     q[HUMAN_JOINTS.index(f"{finger}_pip")] = pip
@@ -529,7 +529,7 @@ class PinchFamily:
         from dataclasses import asdict
         from pathlib import Path
 
-        from ..human_hand import human_hand_urdf
+        from dexvitac_lib.bodies.human_hand import human_hand_urdf
 
         code = inspect.getsource(cls._build) + inspect.getsource(cls._posture) + human_hand_urdf(hand.params)
         key = repr((sorted(asdict(hand.params).items()), fingers, seps.tolist(), narrow, code))
@@ -563,7 +563,7 @@ class PinchFamily:
     def _build(cls, hand, fingers: tuple[str, ...], seps: np.ndarray, narrow: bool = False) -> "PinchFamily":
         from scipy.optimize import minimize
 
-        from ..human_hand import JOINT_LIMITS_RAD
+        from dexvitac_lib.bodies.human_hand import JOINT_LIMITS_RAD
 
         saved_q = hand.joint_angles()
         saved_pose = hand.wrist_pose()
@@ -635,7 +635,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def true_touch(client: int, hand) -> np.ndarray:
     """(5,) N: total contact normal force on each fingertip pad (thumb..little), the
     demonstrator's sense of touch when the rig gives none."""
-    from ...streams import FINGERS
+    from dexvitac_lib.io.streams import FINGERS
 
     out = np.zeros(len(FINGERS))
     for i, f in enumerate(FINGERS):
@@ -646,7 +646,7 @@ def true_touch(client: int, hand) -> np.ndarray:
 
 def pad_corners(hand, finger: str) -> np.ndarray:
     """(4, 3) world positions of a pad face's corners (m)."""
-    from ..human_hand import PAD_SIZE_M
+    from dexvitac_lib.bodies.human_hand import PAD_SIZE_M
 
     pos, quat = hand.pad_frame(finger)
     R = quat_to_matrix(quat)
@@ -661,7 +661,7 @@ def pinch_prediction(hand, axis: np.ndarray, width_m: float, stiffness_n_m: floa
     with ``stiffness_n_m`` times half the overlap of the pads' separation with the width.
     The separation is the pads' actual pose (proprioception, not touch): between the
     innermost corners of the (tilted) pad faces along ``axis``."""
-    from ...streams import FINGERS
+    from dexvitac_lib.io.streams import FINGERS
 
     thumb = float((pad_corners(hand, "thumb") @ axis).max())
     others = float(np.mean([(pad_corners(hand, f) @ axis).min() for f in fingers]))
@@ -774,3 +774,8 @@ class PinchPose:
         if extra_rot is not None:
             R = extra_rot @ R
         return HandCommand(np.asarray(target, float) - R @ mid, matrix_to_quat(R), q)
+
+
+def _subclasses(cls: type) -> list[type]:
+    """Every subclass of ``cls``, recursively."""
+    return [c for s in cls.__subclasses__() for c in (s, *_subclasses(s))]

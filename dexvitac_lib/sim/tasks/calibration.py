@@ -2,7 +2,7 @@
 
 Not one of the paper's tasks and not training data: a short prompted routine the
 operator performs once per rig and session so that every stream sees sharp events at
-known common instants (:mod:`dexvitac_lib.calibration` estimates the latencies from it):
+known common instants (:mod:`dexvitac_lib.process.calibration` estimates the latencies from it):
 
 The routine repeats a cycle (``cycles`` times, ~4.8 s each):
 
@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from ...errors import ConfigError
-from ..human_hand import HUMAN_JOINTS
-from .base import TABLE_TOP_Z, HandCommand, Task, make_box, quat_from_euler
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.bodies.human_hand import HUMAN_JOINTS
+from dexvitac_lib.sim.tasks.base import TABLE_TOP_Z, HandCommand, Task, make_box, quat_from_euler
 
 TAP_FINGERS = ("index", "middle", "ring", "little")
 _FINGER_INDEX = {"thumb": 0, "index": 1, "middle": 2, "ring": 3, "little": 4}

@@ -19,10 +19,9 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from ...streams import FINGERS
-from ..human_hand import HandParams
-from .base import (CAMERA_POSITION_ERROR_M, CAMERA_TILT_ERROR_RAD, TABLE_TOP_Z, ForceRegulator, HandCommand, LowPass,
-                   Task, Tremor, make_box, matrix_to_quat, min_jerk, pad_corners, quat_from_euler, quat_to_matrix)
+from dexvitac_lib.io.streams import FINGERS
+from dexvitac_lib.bodies.human_hand import HandParams
+from dexvitac_lib.sim.tasks.base import (CAMERA_POSITION_ERROR_M, CAMERA_TILT_ERROR_RAD, TABLE_TOP_Z, ForceRegulator, HandCommand, LowPass, Task, Tremor, make_box, matrix_to_quat, min_jerk, pad_corners, quat_from_euler, quat_to_matrix)
 
 BOARD_HALF = (0.16, 0.11, 0.01)  # m
 N_INK = 24

@@ -17,9 +17,8 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from ..human_hand import HandParams
-from .base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze,
-                   Task, Tremor, make_compound, min_jerk, pinch_prediction, series)
+from dexvitac_lib.bodies.human_hand import HandParams
+from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_compound, min_jerk, pinch_prediction, series)
 
 FRUIT_RADIUS_M = 0.028
 BASKET_HALF_M = 0.07
@@ -40,7 +39,7 @@ class Fruit(Task):
     def __init__(self, rng: np.random.Generator, *, n_fruits: int = 3, **kw: Any):
         super().__init__(rng, **kw)
         if not 1 <= n_fruits <= 4:
-            from ...errors import ConfigError
+            from dexvitac_lib.errors import ConfigError
 
             raise ConfigError(f"fruit: n_fruits must be 1-4, got {n_fruits}")
         self.n = n_fruits

@@ -18,9 +18,8 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from ..human_hand import HandParams
-from .base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task,
-                   Tremor, make_box, make_compound, min_jerk, pinch_prediction, quat_from_euler, quat_to_matrix)
+from dexvitac_lib.bodies.human_hand import HandParams
+from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, make_compound, min_jerk, pinch_prediction, quat_from_euler, quat_to_matrix)
 
 MARKER_RADIUS_M = 0.007
 MARKER_LENGTH_M = 0.11

@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 import pybullet as p
 
-from ...errors import ConfigError
+from dexvitac_lib.errors import ConfigError
 
 CONTACT_TOLERANCE_S = 0.04
 """How closely a replayed demonstration's first contacts must match the recording's: the
@@ -49,8 +49,8 @@ class DemoResult:
 
 
 def _task(name: str, seed: int, *, blind: bool, operator: str | None = None):
-    from ..rig import _rng, operator_style
-    from . import TASKS
+    from dexvitac_lib.sim.rig import _rng, operator_style
+    from dexvitac_lib.sim.tasks import TASKS
 
     if name not in TASKS:
         raise ConfigError(f"unknown task {name!r}; known: {sorted(TASKS)}")
@@ -70,8 +70,8 @@ def replay_demonstration(sim_episode, *, blind: bool = False, duration_s: float 
     this is the same person's same motions: the outcome and the contacts should repeat.
     ``DemoResult.first_contact_s`` gives, per finger, when its pad first touched.
     ``duration_s``: stop there (as ``run_episode(duration_s=...)``); None: to the end."""
-    from ..rig import scene_from_episode
-    from .base import Task
+    from dexvitac_lib.sim.rig import scene_from_episode
+    from dexvitac_lib.sim.tasks.base import Task
 
     scene = sim_episode if isinstance(sim_episode, dict) and "objects" in sim_episode \
         else scene_from_episode(sim_episode)
@@ -81,7 +81,7 @@ def replay_demonstration(sim_episode, *, blind: bool = False, duration_s: float 
 def recorded_first_contact(bag_dir) -> np.ndarray:
     """(5,) s: per finger, the true time of the episode's first recorded tactile frame
     flagged in contact (``tactile_truth.npz`` + ``truth.parquet``); NaN: never."""
-    from ... import truth
+    from dexvitac_lib.io import truth
 
     tt = truth.read_tactile_truth(bag_dir)
     rows = truth.read_truth(bag_dir)
@@ -97,9 +97,9 @@ def recorded_first_contact(bag_dir) -> np.ndarray:
 
 
 def _play(task, seed: int, duration_s: float | None = None) -> DemoResult:
-    from .. import world
-    from ..human_hand import HandParams, HumanHand
-    from ..tactile import hand_touch
+    from dexvitac_lib.sim import world
+    from dexvitac_lib.bodies.human_hand import HandParams, HumanHand
+    from dexvitac_lib.sim.tactile import hand_touch
 
     wall0 = time.perf_counter()
     name, blind = task.name, task.blind
@@ -131,10 +131,10 @@ def _play(task, seed: int, duration_s: float | None = None) -> DemoResult:
 
 
 def _first_frame(name: str, seed: int, hidden: dict, size: int) -> np.ndarray:
-    from ...streams import FisheyeIntrinsics
-    from .. import world
-    from ..fisheye import FisheyeCamera
-    from ..human_hand import HandParams, HumanHand
+    from dexvitac_lib.io.streams import FisheyeIntrinsics
+    from dexvitac_lib.sim import world
+    from dexvitac_lib.sim.fisheye import FisheyeCamera
+    from dexvitac_lib.bodies.human_hand import HandParams, HumanHand
 
     task = _task(name, seed, blind=False)
     task.hidden.update(hidden)
@@ -156,7 +156,7 @@ def pixel_change(name: str, seed: int, *, which: str = "invisible", size: int = 
     """(changed, total) pixels of the pre-contact fisheye frame between the task's
     ``which`` ("invisible" or "seen") hidden quantities all at their low and all at their
     high ends; (0, total) when the task has none."""
-    from . import TASKS
+    from dexvitac_lib.sim.tasks import TASKS
 
     ranges = getattr(TASKS[name], which)
     base = _task(name, seed, blind=False).hidden

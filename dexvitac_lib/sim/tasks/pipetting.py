@@ -18,9 +18,8 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from ..human_hand import HandParams
-from .base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task,
-                   Tremor, make_box, min_jerk, pinch_prediction, quat_from_euler, series)
+from dexvitac_lib.bodies.human_hand import HandParams
+from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, min_jerk, pinch_prediction, quat_from_euler, series)
 
 BULB_WIDTH_M = 0.024       # rest distance between the jaw plates' centres
 JAW_HALF = (0.009, 0.003, 0.011)  # jaw plate half extents (x along, y thickness, z height)

@@ -1,2 +1,0 @@
-"""Device adapters. Each real device and its simulated or recorded stand-in is a
-:class:`~dexvitac_lib.drivers.base.Source` of :class:`~dexvitac_lib.streams.Sample`."""

@@ -1,0 +1,1 @@
+"""Per-episode processing stages: tactile-anchored alignment, quality gate, denoising, rig calibration."""

@@ -1,0 +1,574 @@
+"""Rig latency calibration: each stream's latency relative to the tactile clock, from a
+calibration recording (``collect --task calibration``: wrist stops and fingertip taps).
+
+Device latencies (transport + driver + callback) are constants of a rig, so they are
+measured once per rig and session from sharp events every stream sees at the same true
+instant, and subtracted at alignment (``align SESSION --calibration FILE``).
+
+Events (one per landing of the hand on the table, found from the tactile stream):
+
+* **tactile onset** - the total pad force rises by ``onset_n`` after a quiet spell. A
+  tactile frame is the mean of the board's 1 kHz samples since the previous frame, so
+  the landing instant within a frame follows from the frame means around it and a model
+  of the pads' loading (:func:`onset_fits`; for a tap, the tapping pad's own force),
+  whose shape is shared by all landings of a kind. This is the weakest link: a few ms
+  per landing.
+* **glove** (a tap) - the tapping finger's knuckle flexion (MCP stretch) rises at a
+  steady rate and stops when the table stops the fingertip: the knee of the angle.
+* **pose** (a wrist stop) - the T265 position along its motion moves steadily and stops
+  when the hand lands: the knee of the position.
+* **camera** (a wrist stop) - the wrist camera's image stops moving: the knee of the
+  accumulated image motion (:func:`image_motion`, mean optical flow), position-like.
+
+Each knee is a least-squares fit of steady motion that stops (settling over a few ms,
+:func:`fit_knee`) on the de-jittered host stamps (``sync.fit_clock``: a line through
+host vs device stamps), in a short window around a coarse detection (:func:`stop_knee`).
+Per event and stream the lag of the knee behind the tactile onset is one latency
+sample; the stream's latency is their median (robust to a missed or doubled event) and
+its confidence interval a bootstrap over the events. Clock drift of every device
+against the host comes from the host-vs-device clock lines (:func:`drift_ppm`).
+
+The estimate is refused (:class:`CalibrationError`, naming the stream and the reason)
+when a stream has fewer than ``min_events`` usable events or its interval is wider than
+``max_ci_ms`` - e.g. a recording without taps has no glove events.
+
+Output ``rig_calibration.json``: ``latency_ns`` (stream -> int ns, tactile 0) - what
+:func:`load_latencies` returns and alignment subtracts - and per stream ``latency_ms``,
+``ci_ms`` [lo, hi], ``n_events``, ``mad_ms``, ``events_ms`` (every event's lag), plus
+``drift_ppm`` (and its standard error ``drift_se_ppm``) per device, the sources and the
+configuration.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from dexvitac_lib.errors import ConfigError, DexViTacError, RecordingError
+from dexvitac_lib.io.streams import ERGONOMICS, FINGERS, STREAMS, Episode
+from dexvitac_lib.process.sync import FORMAT
+
+CALIBRATION_FILE = "rig_calibration.json"
+REFERENCE = "tactile"
+CALIBRATED = ("glove", "pose", "camera")
+_KNUCKLE = {f: ERGONOMICS.index(m + "MCPStretch") for f, m in zip(FINGERS, ("Thumb", "Index", "Middle", "Ring", "Pinky"))}
+"""The glove channel of each finger's knuckle flexion: a tap moves the finger at the
+knuckle; the outer joints buckle a little under the press, so they are left out."""
+_MS = 1_000_000
+
+
+class CalibrationError(DexViTacError):
+    """A calibration recording does not support an estimate (too few or too weak events)."""
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Event detection and estimation settings.
+
+    Attributes:
+        onset_n: rise of the total pad force above its recent level that marks a
+            landing, N (a landing presses a few N; ghost touches stay below ~0.3 N).
+        quiet_s: before a landing the force must have stayed below its median +
+            ``onset_n / 2`` (+ 3 noise sigmas) for this long, s.
+        max_latency_ms: largest |latency difference| to tactile searched, ms (a rig's
+            devices lag by 0-120 ms each, so +/-150 ms covers any pair).
+        fit_before_ms, fit_after_ms: the knee fit's window around the coarse knee, ms
+            (taps move for ~50 ms before landing and rest >= 100 ms after).
+        stop_travel_m: a landing whose wrist travelled more than this (m) in the 400 ms
+            around it is a wrist stop (they come down ~4 cm), else a tap.
+        min_events: fewest usable events per stream.
+        max_ci_ms: widest accepted confidence interval, ms. A landing's sub-frame
+            tactile onset is uncertain by a few ms, so 6-12 events give intervals of
+            5-15 ms; wider means the events disagree (a routine not performed as asked).
+        bootstrap: bootstrap resamples; ci: interval coverage; seed: bootstrap seed.
+    """
+
+    onset_n: float = 1.0
+    quiet_s: float = 0.2
+    max_latency_ms: float = 150.0
+    fit_before_ms: float = 45.0
+    fit_after_ms: float = 60.0
+    stop_travel_m: float = 0.015
+    min_events: int = 3
+    max_ci_ms: float = 20.0
+    bootstrap: int = 2000
+    ci: float = 0.95
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.onset_n <= 0 or self.quiet_s <= 0 or self.max_latency_ms <= 0:
+            raise ConfigError("CalibrationConfig: onset_n, quiet_s and max_latency_ms must be positive")
+        if self.fit_before_ms <= 0 or self.fit_after_ms <= 0 or self.stop_travel_m <= 0:
+            raise ConfigError("CalibrationConfig: fit windows and stop_travel_m must be positive")
+        if self.min_events < 2 or self.bootstrap < 100 or not 0.5 < self.ci < 1.0 or self.max_ci_ms <= 0:
+            raise ConfigError("CalibrationConfig: need min_events >= 2, bootstrap >= 100, 0.5 < ci < 1, max_ci_ms > 0")
+
+
+# --------------------------------------------------------------------------- knees
+SETTLE_MS = (0.0, 1.0, 2.0, 3.0, 4.0)
+"""Settling times tried by :func:`fit_knee` (ms): a fingertip or hand stopped by the table
+comes to rest within a few ms (the pads compress by a fraction of a millimetre)."""
+
+
+def fit_knee(t: np.ndarray, y: np.ndarray, lo: float, hi: float, step: float = 0.1,
+             settle_ms: Sequence[float] = (0.0,)) -> tuple[float, float]:
+    """When a steadily moving signal y(t) is stopped: a least-squares fit of
+
+        y = a + b g(t - tau) + c max(t - tau, 0),  g(d) = d (d < 0), D (1 - e^{-d/D}) (d >= 0)
+
+    (steady motion at rate b until tau, then settling exponentially over D; D = 0 is a
+    sharp two-slope knee), with tau on a grid of ``step`` over [lo, hi] and D over
+    ``settle_ms``. ``tau`` is the instant the motion was first checked (the contact).
+
+    Returns:
+        (tau, rms residual); (nan, inf) with fewer than 5 points.
+    """
+    t = np.asarray(t, np.float64)
+    y = np.asarray(y, np.float64)
+    if t.size < 5 or hi <= lo:
+        return float("nan"), float("inf")
+    taus = np.arange(lo, hi + step / 2, step)
+    best = (np.inf, float("nan"))
+    for D in settle_ms:
+        d = t[None, :] - taus[:, None]
+        pos = np.maximum(d, 0.0)
+        g = np.minimum(d, 0.0) + (D * (1.0 - np.exp(-pos / D)) if D > 0 else 0.0)
+        X = np.stack([np.ones_like(d), g, pos], axis=-1)  # (K, n, 3)
+        XtX = np.einsum("kni,knj->kij", X, X) + 1e-9 * np.eye(3)
+        beta = np.linalg.solve(XtX, np.einsum("kni,n->ki", X, y)[..., None])[..., 0]
+        sse = ((np.einsum("kni,ki->kn", X, beta) - y[None]) ** 2).sum(axis=1)
+        k = int(np.argmin(sse))
+        if sse[k] < best[0]:
+            best = (float(sse[k]), float(taus[k]))
+    return best[1], float(np.sqrt(best[0] / t.size))
+
+
+def _window(t: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    return np.flatnonzero((t >= lo) & (t <= hi))
+
+
+def _slopes(t: np.ndarray, y: np.ndarray, tau: float) -> tuple[float, float]:
+    """(slope before, slope after) of the continuous two-slope fit with its knee at tau."""
+    d = t - tau
+    X = np.stack([np.ones_like(d), np.minimum(d, 0.0), np.maximum(d, 0.0)], axis=1)
+    beta = np.linalg.lstsq(X, y, rcond=None)[0]
+    return float(beta[1]), float(beta[2])
+
+
+def stop_knee(t_ms: np.ndarray, pos: np.ndarray, around: float, cfg: CalibrationConfig, signed: bool = True
+              ) -> float | None:
+    """When a "moving steadily, then still" signal stops, near ``around`` (ms).
+
+    Coarse: a window of [tau - fit_before, tau + fit_after] slides over +/- ``max_latency_ms``
+    (2 ms steps); the stop is where the two-slope fit inside it moves most before and
+    least after (score = slope before - 3 |slope after|; ``signed``: only motion in the
+    positive direction counts). Then :func:`fit_knee` refines it to 0.1 ms.
+
+    Returns: the knee (ms), or None when nothing moved clearly (score below 4 noise
+    slopes) or too few samples.
+    """
+    lo_w, hi_w = cfg.fit_before_ms, cfg.fit_after_ms
+    best, best_tau = -np.inf, None
+    for tau in np.arange(around - cfg.max_latency_ms, around + cfg.max_latency_ms, 2.0):
+        w = _window(t_ms, tau - lo_w, tau + hi_w)
+        if w.size < 6 or t_ms[w[0]] > tau - lo_w / 2 or t_ms[w[-1]] < tau + hi_w / 2:
+            continue
+        b1, b2 = _slopes(t_ms[w], pos[w], tau)
+        score = (b1 if signed else abs(b1)) - 3.0 * abs(b2)
+        if score > best:
+            best, best_tau = score, tau
+    if best_tau is None:
+        return None
+    w = _window(t_ms, best_tau - lo_w, best_tau + hi_w)
+    tau, rms = fit_knee(t_ms[w], pos[w], best_tau - 12.0, best_tau + 3.0, settle_ms=SETTLE_MS)
+    dt = float(np.median(np.diff(t_ms[w])))
+    # a clear stop: the motion before it beats the fit's noise by far
+    b1, _ = _slopes(t_ms[w], pos[w], tau)
+    if not np.isfinite(tau) or abs(b1) * dt < 4 * rms / np.sqrt(w.size):
+        return None
+    return tau
+
+
+ONSET_RAMPS_MS = np.array([0.0, 2.0, 4.0, 6.0, 8.0])
+"""Durations tried for the pads' first load as the landing is stopped (ms)."""
+ONSET_TAUS_MS = np.arange(2.0, 31.0, 2.0)
+"""Time constants tried for the pads' settling after a landing (ms)."""
+ONSET_SHAPES = [(r, t) for r in ONSET_RAMPS_MS for t in ONSET_TAUS_MS]
+"""Every (ramp, time constant) shape, in the order of :func:`onset_fits`' results."""
+
+
+def onset_fits(t_end_ms: np.ndarray, n_samples: np.ndarray, mean: np.ndarray, k: int, step_ms: float = 1.0,
+               after: int = 5) -> tuple[np.ndarray, np.ndarray] | None:
+    """Sub-frame landing instants from 60 Hz frame means around the first loaded frame
+    ``k``, one per loading time constant of ``ONSET_TAUS_MS``.
+
+    A frame's value is the mean of the board's samples (``n_samples`` of them, 1 ms apart,
+    the last at the frame stamp ``t_end_ms``). The total force after the landing at t0 is
+    modelled, on a constant baseline, as ``S min((t - t0)/R, 1) + F (1 - e^{-(t - t0)/T})``
+    for t > t0: the pads' first load S, taken over R ms as the landing is stopped, then a
+    settling by F (> 0: the press builds up; < 0: an impact relaxes) with time constant
+    T. Linear in (baseline, S, F); t0 is searched in 0.1 ms steps over frames k-1 and k
+    (the detection may miss a frame loaded for its last ms only), on frames k-3 .. k+after. The shape (R, T) is not free per landing: it is a property of the
+    pads and the motion, shared by all landings of a kind (:func:`find_events` picks it
+    by the summed residual), which pins the shape and so the instant.
+
+    Returns:
+        (t0 per shape of ``ONSET_SHAPES`` (KS,) ms on the clock of ``t_end_ms``, residual
+        sum of squares per shape (KS,)), or None at the recording's edges.
+    """
+    lo, hi = k - 3, k + after + 1
+    if lo < 0 or hi > t_end_ms.size:
+        return None
+    n_fr = hi - lo
+    s = np.concatenate([t_end_ms[i] - step_ms * np.arange(int(n_samples[i]))[::-1] for i in range(lo, hi)])
+    fr = np.concatenate([np.full(int(n_samples[i]), i - lo) for i in range(lo, hi)])
+    avg = (fr[:, None] == np.arange(n_fr)[None, :]) / np.bincount(fr, minlength=n_fr)[None, :].astype(np.float64)
+    t0s = np.arange(t_end_ms[k - 2], t_end_ms[k] + 0.05, 0.1)
+    d = s[None, :] - t0s[:, None]  # (K0, n)
+    pos = np.maximum(d, 0.0)
+    on = (d > 0).astype(np.float64)
+    R = ONSET_RAMPS_MS[:, None, None]
+    ramp = np.where(R > 0, np.minimum(pos[None] / np.maximum(R, 1e-9), 1.0), on[None])  # (KR, K0, n)
+    ramp_f = np.einsum("rcn,nf->rcf", ramp, avg)  # (KR, K0, F)
+    u = pos[:, None, :] / ONSET_TAUS_MS[None, :, None]  # (K0, KT, n)
+    rise_f = np.einsum("ctn,nf->ctf", (1 - np.exp(-u)) * on[:, None, :], avg)  # (K0, KT, F)
+    shape = (ONSET_RAMPS_MS.size, t0s.size, ONSET_TAUS_MS.size, n_fr)
+    X = np.stack([np.ones(shape), np.broadcast_to(ramp_f[:, :, None, :], shape),
+                  np.broadcast_to(rise_f[None], shape)], axis=-1)  # (KR, K0, KT, F, 3)
+    y = mean[lo:hi]
+    XtX = np.einsum("rctfi,rctfj->rctij", X, X) + 1e-9 * np.eye(3)
+    beta = np.linalg.solve(XtX, np.einsum("rctfi,f->rcti", X, y)[..., None])[..., 0]
+    sse = ((np.einsum("rctfi,rcti->rctf", X, beta) - y) ** 2).sum(axis=-1)  # (KR, K0, KT)
+    best = np.argmin(sse, axis=1)  # (KR, KT)
+    t0 = t0s[best]
+    sse_best = np.take_along_axis(sse, best[:, None, :], axis=1)[:, 0, :]
+    return t0.reshape(-1), sse_best.reshape(-1)
+
+
+def image_motion(jpeg: Sequence[bytes]) -> np.ndarray:
+    """(M,) mean optical-flow magnitude (px) from frame k-1 to frame k (0 for the first
+    and undecodable frames). Dense flow (Farneback) grows in proportion to the image
+    displacement, unlike a frame difference, which saturates: a frame interval cut short
+    by the stop then counts for its true share of the motion."""
+    import cv2
+
+    out = np.zeros(len(jpeg))
+    prev = None
+    for k, data in enumerate(jpeg):  # one decode per frame is the unavoidable cost
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data is not None and len(data) else None
+        if img is not None and prev is not None and prev.shape == img.shape:
+            flow = cv2.calcOpticalFlowFarneback(prev, img, None, 0.5, 2, 9, 3, 5, 1.1, 0)
+            out[k] = float(np.linalg.norm(flow, axis=2).mean())
+        prev = img
+    return out
+
+
+# --------------------------------------------------------------------------- events
+@dataclass
+class Event:
+    """One landing of the hand: its kind ("tap" / "stop"), the finger (taps), and the
+    knee time of every stream that saw it (ms on the de-jittered host clock, relative
+    to the episode's first tactile stamp)."""
+
+    kind: str
+    finger: str
+    knees_ms: dict[str, float]
+
+
+def _stamps(episode: Episode) -> dict[str, np.ndarray]:
+    from dexvitac_lib.process.sync import fit_clock
+
+    return {s: fit_clock(a.host_ns, a.device_ns, STREAMS[s].period_ns)
+            for s, a in episode.streams.items() if s in STREAMS and len(a)}
+
+
+def drift_ppm(episode: Episode) -> dict[str, tuple[float, float]]:
+    """Per stream with device stamps: how fast its device clock runs against the host
+    clock, ppm (+ = fast), from the slope a of the clock line host = a * device + b
+    (drift = 1/a - 1), and its standard error (ppm; host jitter over a short recording
+    leaves a few ppm).
+
+    Returns: stream -> (drift ppm, standard error ppm).
+    """
+    out = {}
+    for s, a in episode.streams.items():
+        if s in STREAMS and a.device_ns is not None and len(a) >= 10:
+            dev = (np.asarray(a.device_ns, np.int64) - int(a.device_ns[0])).astype(np.float64)
+            host = (np.asarray(a.host_ns, np.int64) - int(a.host_ns[0])).astype(np.float64)
+            if np.ptp(dev) > 0:
+                (slope, _), cov = np.polyfit(dev, host, 1, cov=True)
+                out[s] = (round(float((1.0 / slope - 1.0) * 1e6), 3), round(float(np.sqrt(cov[0, 0]) * 1e6), 3))
+    return out
+
+
+def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tuple[list[Event], dict[str, Any]]:
+    """Every landing in a calibration recording, with each stream's knee time.
+
+    Returns:
+        (events, diagnostics {"onsets": n, "reasons": [...], "onset_shapes": the pads'
+        loading shape per kind, "t0_ns": the host time the knees count from}): events
+        whose tactile onset could not be fitted are left out (reasons say why).
+    """
+    cfg = config or CalibrationConfig()
+    tac = episode.streams.get(REFERENCE)
+    if tac is None or len(tac) < 10 or "force" not in tac.fields:
+        raise RecordingError(episode.path, "no tactile force frames: the calibration needs the tactile stream", REFERENCE)
+    fitted = _stamps(episode)
+    t0 = int(fitted[REFERENCE].min())
+    ms = {s: (v - t0) / _MS for s, v in fitted.items()}
+    order = np.argsort(ms[REFERENCE], kind="stable")
+    t_tac = ms[REFERENCE][order]
+    force = np.asarray(tac.fields["force"], np.float64)[order]
+    per_finger = force.reshape(force.shape[0], force.shape[1], -1).sum(axis=2)  # (M, 5) N
+    total = per_finger.sum(axis=1)
+    n_samp = (np.asarray(tac.fields["n_samples"], np.float64)[order] if "n_samples" in tac.fields
+              else np.full(total.size, 1e3 / STREAMS[REFERENCE].rate_hz))
+    seq = np.asarray(tac.fields["seq"], np.int64)[order] if "seq" in tac.fields else np.arange(total.size)
+
+    # onsets: above the level of the last quiet spell by onset_n, after quiet_s of quiet;
+    # then back to the first frame above that level's noise (the landing's first frame)
+    quiet_n = max(1, int(round(cfg.quiet_s * STREAMS[REFERENCE].rate_hz)))
+    onsets = []
+    k = quiet_n
+    while k < total.size:
+        prev = total[k - quiet_n:k]
+        base = float(np.median(prev))
+        noise = 1.4826 * float(np.median(np.abs(prev - base))) + 1e-3
+        if total[k] - base > cfg.onset_n and prev.max() - base < 0.5 * cfg.onset_n + 3 * noise:
+            first = k
+            while first > k - 3 and total[first - 1] - base > 4 * noise:
+                first -= 1
+            onsets.append(first)
+            k += quiet_n  # one landing, one onset; the pads' baseline may come back shifted
+        k += 1
+    reasons: list[str] = []
+    events: list[Event] = []
+    onset_by_event: list[tuple[np.ndarray, np.ndarray]] = []
+    pose = episode.streams.get("pose")
+    glove = episode.streams.get("glove")
+    cam = episode.streams.get("camera")
+    cam_motion = None
+    if cam is not None and "camera" in ms and "jpeg" in cam.fields and len(cam) > 10:
+        co = np.argsort(ms["camera"], kind="stable")
+        motion = image_motion(np.asarray(cam.fields["jpeg"], object)[co])
+        cam_motion = (ms["camera"][co], np.cumsum(motion))  # accumulated image motion: position-like
+    if pose is not None and "pose" in ms:
+        po = np.argsort(ms["pose"], kind="stable")
+        t_pose = ms["pose"][po]
+        p_pos = np.asarray(pose.fields["position"], np.float64)[po]
+    if glove is not None and "glove" in ms:
+        go = np.argsort(ms["glove"], kind="stable")
+        t_glove = ms["glove"][go]
+        ergo = np.asarray(glove.fields["ergonomics"], np.float64)[go]
+
+    for k in onsets:
+        around = float(t_tac[k])
+        if k < 3 or k + 4 > total.size or np.any(np.diff(seq[k - 3:k + 4]) != 1):
+            reasons.append(f"landing at {around / 1e3:.2f} s: a tactile frame is lost next to it")
+            continue
+        if k < 3 or k + 6 > total.size:
+            continue
+        finger = FINGERS[int(np.argmax(per_finger[k:k + 3].mean(axis=0) - per_finger[k - 3:k].mean(axis=0)))]
+        kind = "tap"
+        knees: dict[str, float] = {}
+        if pose is not None and "pose" in ms:
+            w = _window(t_pose, around - cfg.max_latency_ms - 100, around + cfg.max_latency_ms)
+            if w.size > 20:  # the wrist travelled (medians: robust to T265 low-confidence noise)
+                q = max(2, w.size // 8)
+                travel = np.linalg.norm(np.median(p_pos[w[:q]], axis=0) - np.median(p_pos[w[-q:]], axis=0))
+                kind = "stop" if travel > cfg.stop_travel_m else "tap"
+        if kind == "tap" and glove is not None and "glove" in ms:
+            tau = stop_knee(t_glove, ergo[:, _KNUCKLE[finger]], around, cfg)  # deg, rises as the finger goes down
+            if tau is not None:
+                knees["glove"] = tau
+        if kind == "stop":
+            w = _window(t_pose, around - cfg.max_latency_ms - 100, around + cfg.max_latency_ms)
+            axis = np.linalg.svd(p_pos[w] - p_pos[w].mean(axis=0), full_matrices=False)[2][0]
+            tau = stop_knee(t_pose, p_pos @ axis, around, cfg, signed=False)
+            if tau is not None:
+                knees["pose"] = tau
+            if cam_motion is not None:
+                tau = stop_knee(cam_motion[0], cam_motion[1], around, cfg)
+                if tau is not None:
+                    knees["camera"] = tau
+        # a tap loads one pad: its own force is the cleaner onset signal (a fifth of the noise)
+        signal = per_finger[:, FINGERS.index(finger)] if kind == "tap" else total
+        fits = onset_fits(t_tac, n_samp, signal, k)
+        if fits is None:
+            continue
+        events.append(Event(kind, finger, knees))
+        onset_by_event.append(fits)
+    # the pads' loading shape is shared by all landings of a kind: pick it by the summed residual
+    shapes = {}
+    for kind in ("tap", "stop"):
+        idx = [i for i, e in enumerate(events) if e.kind == kind]
+        if idx:
+            j = int(np.argmin(sum(onset_by_event[i][1] for i in idx)))
+            shapes[kind] = {"ramp_ms": float(ONSET_SHAPES[j][0]), "tau_ms": float(ONSET_SHAPES[j][1])}
+            for i in idx:
+                events[i].knees_ms[REFERENCE] = float(onset_by_event[i][0][j])
+    return events, {"onsets": len(onsets), "reasons": reasons, "onset_shapes": shapes, "t0_ns": t0}
+
+
+# --------------------------------------------------------------------------- estimate
+def _bootstrap_median(x: np.ndarray, cfg: CalibrationConfig) -> tuple[float, float]:
+    rng = np.random.default_rng(cfg.seed)
+    med = np.median(x[rng.integers(0, x.size, (cfg.bootstrap, x.size))], axis=1)
+    a = (1.0 - cfg.ci) / 2
+    return float(np.quantile(med, a)), float(np.quantile(med, 1.0 - a))
+
+
+def estimate(episodes: Sequence[Episode], config: CalibrationConfig | None = None) -> dict[str, Any]:
+    """Latency of each stream relative to tactile from one or more calibration recordings.
+
+    Args:
+        episodes: calibration recordings of one rig (their events are pooled).
+    Returns:
+        the ``rig_calibration.json`` document (see the module doc).
+    Raises:
+        CalibrationError: no landings at all, or a stream with too few / too
+            inconsistent events (the message names the stream and the counts).
+    """
+    cfg = config or CalibrationConfig()
+    events: list[Event] = []
+    reasons: list[str] = []
+    drift: dict[str, list[tuple[float, float]]] = {}
+    present: set[str] = set()
+    for ep in episodes:
+        ev, diag = find_events(ep, cfg)
+        events += ev
+        reasons += diag["reasons"]
+        present |= {s for s in CALIBRATED if s in ep.streams and len(ep.streams[s])}
+        for s, v in drift_ppm(ep).items():
+            drift.setdefault(s, []).append(v)
+    where = ", ".join(str(ep.path) for ep in episodes)
+    if not events:
+        raise CalibrationError(f"{where}: no landings found (the total pad force never rose by "
+                               f"{cfg.onset_n} N after a quiet spell): not a calibration routine")
+    streams: dict[str, Any] = {}
+    latency_ns = {REFERENCE: 0}
+    problems = []
+    for s in CALIBRATED:
+        if s not in present:
+            continue
+        lags = np.array([e.knees_ms[s] - e.knees_ms[REFERENCE] for e in events if s in e.knees_ms])
+        kind = "taps" if s == "glove" else "wrist stops"
+        n_kind = sum(e.kind == ("tap" if s == "glove" else "stop") for e in events)
+        if lags.size < cfg.min_events:
+            problems.append(f"{s}: {lags.size} usable events in {n_kind} {kind} (need >= {cfg.min_events})")
+            continue
+        med = float(np.median(lags))
+        lo, hi = _bootstrap_median(lags, cfg)
+        mad = float(1.4826 * np.median(np.abs(lags - med)))
+        if hi - lo > cfg.max_ci_ms:
+            problems.append(f"{s}: events too inconsistent ({cfg.ci:.0%} interval {lo:.1f}..{hi:.1f} ms, "
+                            f"wider than {cfg.max_ci_ms} ms, from {lags.size} events)")
+            continue
+        latency_ns[s] = int(round(med * _MS))
+        streams[s] = {"latency_ms": round(med, 3), "ci_ms": [round(lo, 3), round(hi, 3)], "n_events": int(lags.size),
+                      "mad_ms": round(mad, 3), "events_ms": [round(float(v), 3) for v in lags]}
+    if problems:
+        raise CalibrationError(f"{where}: calibration refused - " + "; ".join(problems)
+                               + f" ({len(events)} landings found: {sum(e.kind == 'tap' for e in events)} taps, "
+                                 f"{sum(e.kind == 'stop' for e in events)} wrist stops)")
+    return {
+        "format": FORMAT,
+        "reference": REFERENCE,
+        "latency_ns": latency_ns,
+        "streams": streams,
+        "drift_ppm": {s: round(float(np.median([d for d, _ in v])), 3) for s, v in drift.items()},
+        "drift_se_ppm": {s: round(float(np.median([e for _, e in v])), 3) for s, v in drift.items()},
+        "events": {"taps": sum(e.kind == "tap" for e in events), "wrist_stops": sum(e.kind == "stop" for e in events),
+                   "skipped": reasons},
+        "sources": [str(ep.path) for ep in episodes],
+        "config": asdict(cfg),
+    }
+
+
+def calibration_episodes(path: str | Path) -> list[Path]:
+    """The calibration recordings at ``path``: an episode bag directory, or every
+    episode of task "calibration" in a session folder (every episode if none is)."""
+    from dexvitac_lib.io.session import load_session
+
+    path = Path(path)
+    if not (path / "session.json").exists():
+        return [path]
+    sess = load_session(path)
+    recs = [r for r in sess.episodes if r.task == "calibration"] or list(sess.episodes)
+    if not recs:
+        raise RecordingError(path, "session has no episodes")
+    return [sess.episode_dir(r) for r in recs]
+
+
+def calibrate(path: str | Path, out: str | Path | None = None, config: CalibrationConfig | None = None
+              ) -> dict[str, Any]:
+    """Estimate the rig's latencies from the calibration recording(s) at ``path`` and,
+    with ``out``, write them there (``rig_calibration.json``). Returns the document."""
+    from dexvitac_lib.io.bag import read_episode
+
+    doc = estimate([read_episode(d) for d in calibration_episodes(path)], config)
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    return doc
+
+
+def true_latencies(bag_dir: str | Path) -> dict[str, int] | None:
+    """A simulated episode's true latencies relative to tactile (ns), from its
+    ``sim_episode.json``; None for a real recording."""
+    side = Path(bag_dir) / "sim_episode.json"
+    if not side.exists():
+        return None
+    clocks = json.loads(side.read_text())["clocks"]
+    ref = clocks[REFERENCE]["latency_ns"]
+    return {s: int(c["latency_ns"] - ref) for s, c in clocks.items()}
+
+
+def format_calibration(doc: dict[str, Any]) -> str:
+    """A few lines: per stream the latency, its interval and the events it rests on."""
+    lines = [f"latency relative to tactile ({doc['events']['taps']} taps, {doc['events']['wrist_stops']} wrist stops):"]
+    for s, st in doc["streams"].items():
+        lo, hi = st["ci_ms"]
+        lines.append(f"  {s:7s} {st['latency_ms']:8.2f} ms  [{lo:.2f}, {hi:.2f}]  from {st['n_events']} events")
+    if doc["drift_ppm"]:
+        lines.append("clock drift vs host (ppm): " + ", ".join(f"{s} {v:+.1f}" for s, v in doc["drift_ppm"].items()))
+    return "\n".join(lines)
+
+
+def compare_alignment(bag_dir: str | Path, latency_ns: dict[str, int]):
+    """Alignment error of one (held-out, simulated) episode against its ground truth,
+    without and with a rig calibration.
+
+    Methods: ``paper`` (the paper's rule on host stamps), ``paper+calibration`` (the
+    rule on stamps minus the calibrated latencies) and ``offset+calibration`` (clock-line
+    de-jittered stamps minus the calibrated latencies, nearest match).
+
+    Returns:
+        (table: one row per method x stream with mean / p95 / max |error| ms and
+        unmatched anchors, {method: {stream: (N,) signed errors ms}} for histograms).
+    """
+    import pandas as pd
+
+    from dexvitac_lib.process import sync
+    from dexvitac_lib.io.bag import read_episode
+    from dexvitac_lib.io.truth import read_truth
+
+    ep, tr = read_episode(bag_dir), read_truth(bag_dir)
+    if tr is None:
+        raise RecordingError(bag_dir, "no ground truth (truth.parquet): only a simulated episode can be scored")
+    cfg = sync.SyncConfig(latency_ns=dict(latency_ns))
+    results = {"paper": sync.align(ep, "paper", truth=tr), "paper+calibration": sync.align(ep, "paper", cfg, tr),
+               "offset+calibration": sync.align(ep, "offset", cfg, tr)}
+    rows, errors = [], {}
+    for name, res in results.items():
+        errors[name] = {s: e / 1e6 for s, e in sync.match_errors(res, ep, tr).items()}
+        for s in sync.MATCHED:
+            st = res.report["streams"][s]
+            e = st.get("abs_error_ms")
+            if e:
+                rows.append({"method": name, "stream": s, "mean_ms": e["mean"], "p95_ms": e["p95"], "max_ms": e["max"],
+                             "unmatched": st["unmatched"]})
+    return pd.DataFrame(rows).set_index(["method", "stream"]), errors
