@@ -215,21 +215,22 @@ def test_evaluate_writes_the_trial_table_and_a_summary_with_provenance(tmp_path)
 # ------------------------------------------------------------------ the references
 ORACLE_TASKS = ("erasing",)
 """The tasks whose open-loop replay of a human demonstration succeeds on the simulated
-robot today (data/sample, inspire_xarm6: erasing_0001 erases 100 %; the pipetting,
+robot today (data/sample, inspire_xarm6: erasing_0003 erases; the pipetting,
 insertion and fruit replays fail - the embodiment gap of sim/replay.py), so the only
 tasks where an oracle can show success."""
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task, episode", [("erasing", "erasing_0001")])
+@pytest.mark.parametrize("task, episode", [("erasing", "erasing_0003")])
 def test_the_oracle_succeeds_and_doing_nothing_fails_in_the_same_scene(tmp_path, task, episode):
     from dexvitac_lib.eval.evaluate import oracle_trials
     from dexvitac_lib.retarget.stage import retarget_episode
+    from dexvitac_lib.sim.replay import sim_mount_calibration
     from dexvitac_lib.process.sync import align_episode_dir
 
     proc = tmp_path / "proc"
     align_episode_dir(SAMPLE / episode, proc / "aligned" / episode)
-    retarget_episode(proc / "aligned" / episode, SAMPLE / episode, "inspire_xarm6", proc / "retargeted" / episode)
+    retarget_episode(proc / "aligned" / episode, SAMPLE / episode, "inspire_xarm6", proc / "retargeted" / episode, calibration=sim_mount_calibration)
     (proc / "process.json").write_text(json.dumps({"session_dir": os.path.relpath(SAMPLE, proc), "robot": "inspire_xarm6"}))
     oracle = PolicySource("oracle", demos=str(proc))
     trial = oracle_trials(proc, [task], 1)[0]

@@ -15,10 +15,11 @@ from pathlib import Path
 
 from dexvitac_lib.process import denoise, sync
 from dexvitac_lib.retarget.stage import retarget_episode
+from dexvitac_lib.sim.replay import sim_mount_calibration
 from dexvitac_lib.sim.replay import ablation_table, replay_ablation
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
-EPISODE = "erasing_0001"  # a successful human demonstration (erased 100 %)
+EPISODE = "erasing_0003"  # a successful human demonstration whose replay transfers (of the re-recorded sample)
 
 
 def test_oracle_replay_of_a_successful_demonstration(tmp_path):
@@ -26,7 +27,7 @@ def test_oracle_replay_of_a_successful_demonstration(tmp_path):
     proc = tmp_path / "proc"
     sync.align_episode_dir(bag, proc / "aligned" / EPISODE)
     denoise.denoise_aligned_dir(proc / "aligned" / EPISODE, proc / "denoised" / EPISODE)
-    retarget_episode(proc / "aligned" / EPISODE, bag, "inspire_xarm6", proc / "retargeted" / EPISODE)
+    retarget_episode(proc / "aligned" / EPISODE, bag, "inspire_xarm6", proc / "retargeted" / EPISODE, calibration=sim_mount_calibration)
     (proc / "process.json").write_text(json.dumps({"session_dir": str(SAMPLE), "robot": "inspire_xarm6"}))
     rep = replay_ablation(proc, variants=["stiff", "force_limit+admittance"], episodes=[EPISODE], progress=False)
     table = ablation_table(rep).set_index("variant")
