@@ -7,12 +7,11 @@ kills at many moments of every stage.
 """
 from __future__ import annotations
 
-import subprocess
 import time
 
 import pytest
 from dataset_fixtures import make_session
-from kill_runs import dataset_files, env, kill_and_rerun, leftovers, process_cmd, run_process
+from kill_runs import dataset_files, kill_and_rerun, leftovers, run_process
 
 pytestmark = pytest.mark.slow
 
@@ -30,21 +29,22 @@ def tiny(tmp_path_factory):
 
 
 def test_a_second_concurrent_run_is_refused_clearly(tiny):
+    """A run into an output folder whose lock a live process holds refuses, naming that pid,
+    and leaves the folder alone; once the holder is gone the run completes. The holder is
+    this test process (a real first run may finish a tiny session before a second starts)."""
+    import os
+
+    from dexvitac_lib.safety import OutputLock
+
     session, clean, _ = tiny
     out = session.parent / "concurrent"
-    first = subprocess.Popen(process_cmd(session, out), stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL, env=env())
-    try:
-        deadline = time.monotonic() + 60
-        while not (out / ".dexvitac.lock").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
+    with OutputLock(out, "process"):
         second = run_process(session, out)
         assert second.returncode == 2
-        assert f"in use by another 'process' run (pid {first.pid}" in second.stderr
+        assert f"in use by another 'process' run (pid {os.getpid()}" in second.stderr
         assert "Traceback" not in second.stderr
-        assert first.wait(timeout=600) == 0
-    finally:
-        first.kill()
+        assert sorted(p.name for p in out.iterdir()) == [".dexvitac.lock"]  # nothing written beside the lock
+    assert run_process(session, out).returncode == 0
     assert dataset_files(out) == clean and leftovers(out) == []
 
 
