@@ -5,7 +5,7 @@ encoding - and the simulated seconds per wall second, with and without the camer
 Run ``python -m pytest tests/benchmarks/test_bench_sim_speed.py -m benchmarks -s``
 (``DEXVITAC_SPEED_TASK``, ``DEXVITAC_SPEED_SIZES=0,96,224`` (0: camera off), ``DEXVITAC_SPEED_SECONDS``
 choose the episode). To compare with another commit, run the same file there
-(``git worktree add /tmp/before <commit>``; ``PYTHONPATH=/tmp/before python
+(``git worktree add ../before <commit>``; ``PYTHONPATH=../before python
 tests/benchmarks/test_bench_sim_speed.py``) and set the two JSON outputs side by side
 with ``--compare before.json after.json``.
 
