@@ -145,11 +145,10 @@ def _align(sub: argparse._SubParsersAction) -> Runner:
         args.method = args.method or ("offset" if args.calibration else "paper")
         report = align_session(args.session, args.out, method=args.method, workers=args.workers,
                                calibration=args.calibration)
-        n_ok, failed = len(report["training_episodes"]), report["failed"]
-        print(f"aligned {len(report['episodes'])} episodes ({args.method}) -> {args.out}: "
-              f"{n_ok} pass the quality gate, {len(failed)} excluded")
-        for episode_id, reasons in sorted(failed.items()):
-            print(f"  excluded {episode_id}: {'; '.join(map(str, reasons))}")
+        print(f"aligned {len(report.details)} episodes ({args.method}) -> {args.out}: "
+              f"{len(report.done)} pass the quality gate, {len(report.failed)} excluded")
+        for episode_id, reason in sorted(report.failed.items()):
+            print(f"  excluded {episode_id}: {reason}")
         return 0
 
     p.set_defaults(run=run)
@@ -187,10 +186,10 @@ def _denoise(sub: argparse._SubParsersAction) -> Runner:
 
         expect_folder(args.aligned, "aligned")
         report = denoise_aligned(args.aligned, args.out, variant=args.variant, workers=args.workers)
-        print(f"denoised {len(report['episodes'])} episodes -> {args.out} ({len(report['failed'])} failed)")
-        for episode_id, error in sorted(report["failed"].items()):
+        print(f"denoised {len(report.done)} episodes -> {args.out} ({len(report.failed)} failed)")
+        for episode_id, error in sorted(report.failed.items()):
             print(f"  failed {episode_id}: {error}")
-        return 0 if not report["failed"] else 1
+        return 0 if not report.failed else 1
 
     p.set_defaults(run=run)
     return run
@@ -303,16 +302,16 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
             expect_folder(args.session, "session")
         rep = retarget_session(args.aligned, args.session, args.robot, args.out, progress=True,
                                calibration=args.calibration or sim_mount_calibration, workers=args.workers)
-        t = rep["totals"]
-        print(f"retargeted {len(rep['episodes']) - len(rep['failed'])} episodes ({t['frames']} frames) to {args.robot}: "
+        t = rep.summary["totals"]
+        print(f"retargeted {len(rep.done)} episodes ({t['frames']} frames) to {args.robot}: "
               f"glove held {t['glove_held']}, pose held {t['pose_held']}, clamped {t['ee_clamped']}, "
               f"unreachable {t['unreachable']} -> {args.out}")
-        for episode_id, reason in sorted(rep["failed"].items()):
+        for episode_id, reason in sorted(rep.failed.items()):
             print(f"  failed {episode_id}: {reason}")
         if args.replay:
             from dexvitac_lib.sim.replay import replay_session
 
-            session = args.session or rep["session_dir"]
+            session = args.session or rep.summary["session_dir"]
             table = replay_session(args.out, session, robot=args.robot, workers=args.workers,
                                    progress=True)["per_task"]
             for task, row in table.items():

@@ -7,8 +7,10 @@
     OUT/process.json     the pointer to the session (relative path) and the robot
     OUT/aligned/         OUT/denoised/   OUT/retargeted/   OUT/lerobot/  (the dataset)
 
-Each stage folder gets a completion marker, ``_COMPLETE.json``, written last, holding
-the fingerprint of what the stage read and what ran: the stat of every input file (path,
+Each stage returns a :class:`~dexvitac_lib.reports.StageReport` (``failed``: episode id ->
+one-line reason, the same shape for every stage). Each stage folder gets a completion
+marker, ``_COMPLETE.json``, written last, holding that report (without its per-episode
+details) and the fingerprint of what the stage read and what ran: the stat of every input file (path,
 size, mtime), the stage's full settings (its config dataclass, every field) and a hash of
 the stage's code (the source of its entry module and of every ``dexvitac_lib`` module it
 imports, transitively). A stage whose marker matches is skipped; a stage
@@ -35,10 +37,11 @@ from typing import Any, Callable
 
 from dexvitac_lib import __version__
 from dexvitac_lib.process.layout import POINTER_FILE, STAGE_DIRS
-from dexvitac_lib.dataset.export import VideoConfig, export_lerobot, is_export
+from dexvitac_lib.dataset.export import VideoConfig, export_lerobot, export_report, is_export
 from dexvitac_lib.process.denoise import DenoiseConfig
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.process.quality import QualityConfig
+from dexvitac_lib.reports import StageReport
 from dexvitac_lib.safety import (OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, json_field_is, remove_owned)
 from dexvitac_lib.process.sync import SyncConfig
 
@@ -174,16 +177,32 @@ def is_complete(stage_dir: Path, fp: str) -> bool:
         return False
 
 
-def write_marker(stage_dir: Path, stage: str, fp: str, summary: dict[str, Any]) -> None:
-    """The completion marker (atomically: written to a temporary name, then renamed)."""
+def write_marker(stage_dir: Path, fp: str, report: StageReport) -> None:
+    """The completion marker: the fingerprint and the stage's report without its
+    per-episode details (atomically: written to a temporary name, then renamed)."""
     marker = Path(stage_dir) / MARKER_FILE
     tmp = marker.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"stage": stage, "fingerprint": fp, "summary": summary}, indent=2, sort_keys=True, default=str))
+    doc = {"stage": report.stage, "fingerprint": fp, "report": report.to_dict(details=False)}
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True, default=str))
     tmp.replace(marker)
 
 
+def read_marker(stage_dir: Path) -> StageReport:
+    """The report a completed stage's marker holds (also a marker of before
+    :class:`StageReport`, whose ``summary`` held the report's fields).
+
+    Raises:
+        RecordingError: no readable marker (the stage is not complete).
+    """
+    try:
+        doc = json.loads((Path(stage_dir) / MARKER_FILE).read_text())
+        return StageReport.from_dict(doc["report"] if "report" in doc else doc.get("summary", {}), doc.get("stage"))
+    except (OSError, ValueError, KeyError, AttributeError, ConfigError):
+        raise RecordingError(stage_dir, "stage not complete (no readable marker)") from None
+
+
 # --------------------------------------------------------------------------- stages
-def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None) -> dict[str, Any]:
+def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None) -> StageReport:
     """The retargeting stage (``retarget/stage.py``) over every aligned episode."""
     from dexvitac_lib.retarget import stage
 
@@ -192,11 +211,6 @@ def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: b
 
     return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress,
                                   calibration=sim_mount_calibration, **kw)
-
-
-def _failed(report: dict[str, Any]) -> dict[str, str]:
-    failed = report.get("failed", {}) if isinstance(report, dict) else {}
-    return {str(k): "; ".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v) for k, v in failed.items()}
 
 
 def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6", progress: bool = True, *,
@@ -211,7 +225,8 @@ def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_
         config: full settings. force: redo every stage.
     Returns:
         {"stages": {stage: "ran" | "skipped"}, "dataset": path, "episodes": exported
-        count, "excluded": {episode_id: reason}}.
+        count, "frames": exported frames, "excluded": {episode_id: reason},
+        "reports": {stage: StageReport} (a skipped stage's from its marker, without details)}.
     """
     from dexvitac_lib.io.session import load_session
 
@@ -250,40 +265,38 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
     d = {s: out / STAGE_DIRS[s] for s in STAGES}
     clean_partials(out, STAGE_DIRS["export"])
 
-    def align() -> dict[str, Any]:
-        rep = align_session(session_dir, d["align"], method=cfg.method, workers=cfg.workers, progress=progress,
-                            config=cfg.sync, quality_config=cfg.quality)
-        return {"training_episodes": rep["training_episodes"], "failed": rep["failed"]}
+    def align() -> StageReport:
+        return align_session(session_dir, d["align"], method=cfg.method, workers=cfg.workers, progress=progress,
+                             config=cfg.sync, quality_config=cfg.quality)
 
-    def denoise_() -> dict[str, Any]:
-        rep = denoise_aligned(d["align"], d["denoise"], config=cfg.denoise, variant=cfg.variant, workers=cfg.workers,
-                              progress=progress)
-        return {"failed": rep["failed"]}
+    def denoise_() -> StageReport:
+        return denoise_aligned(d["align"], d["denoise"], config=cfg.denoise, variant=cfg.variant, workers=cfg.workers,
+                               progress=progress)
 
-    def retarget() -> dict[str, Any]:
-        rep = run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress, cfg.retarget)
-        return {"failed": _failed(rep)}
+    def retarget() -> StageReport:
+        return run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress, cfg.retarget)
 
-    def export() -> dict[str, Any]:
-        skip = {**_marker_failures(d["denoise"]), **_marker_failures(d["retarget"])}
-        info = export_lerobot(out, d["export"], video=cfg.video, overwrite=True, progress=progress,
-                              robot_type=cfg.robot, exclude=skip)
-        return {"total_episodes": info["total_episodes"], "total_frames": info["total_frames"], "excluded": skip}
+    def export() -> StageReport:
+        skip = {k: f"{STAGE_DIRS[s]}: {v}" for s in ("denoise", "retarget") for k, v in read_marker(d[s]).failed.items()}
+        export_lerobot(out, d["export"], video=cfg.video, overwrite=True, progress=progress, robot_type=cfg.robot,
+                       exclude=skip)
+        return export_report(d["export"])
 
-    plan: list[tuple[str, Callable[[], dict[str, Any]], dict[str, Any], tuple[Path, ...]]] = [
+    plan: list[tuple[str, Callable[[], StageReport], dict[str, Any], tuple[Path, ...]]] = [
         ("align", align, {"method": cfg.method, "sync": asdict(cfg.sync), "quality": asdict(cfg.quality)}, (session_dir,)),
         ("denoise", denoise_, {"variant": cfg.variant, "denoise": asdict(cfg.denoise)}, (d["align"],)),
         ("retarget", retarget, {"robot": cfg.robot, "retarget": asdict(cfg.retarget)}, (d["align"],)),
         ("export", export, {"video": asdict(cfg.video)}, (d["align"], d["denoise"], d["retarget"])),
     ]
     status: dict[str, str] = {}
+    reports: dict[str, StageReport] = {}
     with tqdm(total=len(plan), desc="process", unit="stage", disable=not progress) as bar:
         for name, run, settings, inputs in plan:
             bar.set_postfix_str(name)
             fp = fingerprint(name, settings, *inputs)
             if not force and is_complete(d[name], fp):
                 status[name] = "skipped"
-                summary = json.loads((d[name] / MARKER_FILE).read_text()).get("summary", {})
+                reports[name] = read_marker(d[name])
             else:
                 legacy = json_field_is(MARKER_FILE, "stage", name)  # folders of runs before ownership markers
                 if name != "export":  # the export replaces its folder atomically itself
@@ -291,26 +304,16 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
                     claim_folder(d[name], name)
                 else:
                     check_owned(d[name], name, lambda f: legacy(f) or is_export(f))
-                summary = run()
-                write_marker(d[name], name, fp, summary)
+                reports[name] = run()
+                write_marker(d[name], fp, reports[name])
                 status[name] = "ran"
-            # the first stage to fail an episode gives its reason (a later stage failing on
-            # an already-excluded episode only repeats the consequence)
-            if name == "align":
-                for k, v in _failed(summary).items():
-                    excluded.setdefault(k, v)
-            elif name == "export":
-                for k, v in summary.get("excluded", {}).items():
-                    excluded.setdefault(k, v)
             bar.update()
+    # the first stage to fail an episode gives its reason (the export's exclusions carry the
+    # denoise / retarget failures; a later stage failing on an already-excluded episode
+    # only repeats the consequence)
+    for name in ("align", "export"):
+        for k, v in reports[name].failed.items():
+            excluded.setdefault(k, v)
+    summary = reports["export"].summary
     return {"stages": status, "dataset": str(d["export"]), "episodes": summary["total_episodes"],
-            "frames": summary["total_frames"], "excluded": excluded}
-
-
-def _marker_failures(stage_dir: Path) -> dict[str, str]:
-    """Episodes a completed stage reported as failed (from its marker's summary)."""
-    try:
-        summary = json.loads((stage_dir / MARKER_FILE).read_text()).get("summary", {})
-    except (OSError, ValueError):
-        raise RecordingError(stage_dir, "stage not complete (no marker)") from None
-    return {k: f"{stage_dir.name}: {v}" for k, v in _failed(summary).items()}
+            "frames": summary["total_frames"], "excluded": excluded, "reports": reports}

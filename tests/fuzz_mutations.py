@@ -27,9 +27,10 @@ import signal
 import struct
 import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import yaml
@@ -337,6 +338,17 @@ def _fs(rng, bag, ctx):
     if kind == "no_read_permission":
         f.chmod(0)
         return kind
+    make_odd_file(f, kind)
+    return kind
+
+
+ODD_FILES = ("directory", "dangling_symlink", "fifo", "device", "zero_length", "sparse_huge")
+
+
+def make_odd_file(f: Path, kind: str) -> None:
+    """Put an oddity of ``kind`` (one of :data:`ODD_FILES`) in the place of the file ``f``:
+    a directory, a dangling symlink, a FIFO, a link to /dev/zero, an empty file or an 8 GiB
+    sparse file."""
     f.unlink()
     if kind == "directory":
         f.mkdir()
@@ -351,16 +363,28 @@ def _fs(rng, bag, ctx):
     elif kind == "sparse_huge":
         with f.open("wb") as fh:
             fh.truncate(8 << 30)
-    return kind
+    else:
+        raise ValueError(f"unknown file oddity {kind!r} (choose from {ODD_FILES})")
 
 
 # ----------------------------------------------------------------------------- classification
-class _Hang(BaseException):
-    """The case's alarm; a BaseException, so no ``except Exception`` in the reader swallows it."""
+class Hang(BaseException):
+    """A time limit ran out; a BaseException, so no ``except Exception`` in the reader swallows it."""
 
 
-def _alarm(signum, frame):
-    raise _Hang()
+@contextmanager
+def time_limit(seconds: int) -> Iterator[None]:
+    """Raise :class:`Hang` inside the block once ``seconds`` have passed (SIGALRM: main thread)."""
+    def alarm(signum, frame):
+        raise Hang()
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
 
 
 def same_episode(a, b) -> bool:
@@ -448,23 +472,17 @@ def run_bag_case(episode: str, kind: str, seed: int, work: Path, baseline, ctx: 
     case.parent.mkdir(parents=True)
     shutil.copytree(SAMPLE / episode, case, ignore=shutil.ignore_patterns("truth.parquet", "tactile_truth.npz"))
     what = MUTATIONS[kind](rng, case, ctx)
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(CASE_TIMEOUT_S)
     try:
-        ep = bag.read_episode(case)
-        signal.alarm(0)
-    except _Hang:
+        with time_limit(CASE_TIMEOUT_S):
+            ep = bag.read_episode(case)
+    except Hang:
         return Result(episode, kind, seed, what, "hang")
     except DexViTacError as exc:
-        signal.alarm(0)
         named = str(case) in str(exc) or case.name in str(exc)
         return Result(episode, kind, seed, what, "clear error" if named else "raw exception", str(exc)[:300])
     except Exception as exc:  # noqa: BLE001 - this is what the fuzzer looks for
-        signal.alarm(0)
         return Result(episode, kind, seed, what, "raw exception", f"{type(exc).__name__}: {exc}"[:300])
     finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
         _restore_permissions(case.parent)
         shutil.rmtree(case.parent, ignore_errors=True)
     flags = read_flags(ep.metadata)

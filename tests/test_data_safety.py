@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
+from fuzz_mutations import ODD_FILES, layout, make_odd_file, same_episode, time_limit
 from dexvitac_lib.io import bag
 from dexvitac_lib.process import quality
 from dexvitac_lib import safety
@@ -50,22 +51,6 @@ def _bag_copy(tmp_path: Path, name: str = EPISODE) -> Path:
     out = tmp_path / name
     shutil.copytree(SAMPLE / name, out, ignore=shutil.ignore_patterns("truth.parquet", "*.npz"))
     return out
-
-
-def _same(a, b) -> bool:
-    if set(a.streams) != set(b.streams) or a.intrinsics != b.intrinsics:
-        return False
-    for k, x in a.streams.items():
-        y = b.streams[k]
-        if not np.array_equal(x.host_ns, y.host_ns):
-            return False
-        for f, v in x.fields.items():
-            if v.dtype == object:
-                if list(v) != list(y.fields[f]):
-                    return False
-            elif not np.array_equal(v, y.fields[f], equal_nan=True):
-                return False
-    return True
 
 
 @pytest.fixture(scope="module")
@@ -284,46 +269,19 @@ def test_align_reports_refused_entries_beside_the_others(tmp_path):
         d["episodes"].append({**d["episodes"][0], "episode_id": "../../escaped_x"})
     session = _session(tmp_path / "session", edit=edit)
     rep = align_session(session, tmp_path / "aligned", workers=1, progress=False)
-    assert "not a safe id" in rep["failed"]["episodes[1]"][0]
-    assert [r["episode_id"] for r in rep["episodes"]] == [EPISODE]
+    assert "not a safe id" in rep.failed["episodes[1]"]
+    assert [r["episode_id"] for r in rep.details] == [EPISODE]
     assert not (tmp_path / "escaped_x").exists()
 
 
 # =============================================================== 3. file-system oddities
-class _Hang(BaseException):
-    """Raised by the alarm; a BaseException, so no ``except Exception`` in the reader swallows it."""
-
-
-def _alarm(signum, frame):
-    raise _Hang()
-
-
-@pytest.mark.parametrize("kind", ["directory", "dangling_symlink", "fifo", "device", "zero_length", "sparse_huge"])
+@pytest.mark.parametrize("kind", ODD_FILES)
 def test_file_system_oddities_are_clear_errors_never_a_hang(tmp_path, kind):
     b = _bag_copy(tmp_path)
     f = b / f"{EPISODE}.mcap"
-    f.unlink()
-    if kind == "directory":
-        f.mkdir()
-    elif kind == "dangling_symlink":
-        f.symlink_to("gone.mcap")
-    elif kind == "fifo":
-        os.mkfifo(f)
-    elif kind == "device":
-        f.symlink_to("/dev/zero")
-    elif kind == "zero_length":
-        f.write_bytes(b"")
-    elif kind == "sparse_huge":
-        with f.open("wb") as fh:
-            fh.truncate(16 << 30)
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(20)
-    try:
-        with pytest.raises(RecordingError) as err:
-            bag.read_episode(b)
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
+    make_odd_file(f, kind)
+    with time_limit(20), pytest.raises(RecordingError) as err:
+        bag.read_episode(b)
     assert f.name in str(err.value)
 
 
@@ -331,14 +289,9 @@ def test_a_metadata_yaml_fifo_is_ignored_not_opened(tmp_path, baseline):
     b = _bag_copy(tmp_path)
     (b / "metadata.yaml").unlink()
     os.mkfifo(b / "metadata.yaml")
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(20)
-    try:
+    with time_limit(20):
         ep = bag.read_episode(b)
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-    assert _same(ep, baseline) and ep.metadata["recovered"] and "FIFO" in ep.metadata["recovery"][0]
+    assert same_episode(ep, baseline) and ep.metadata["recovered"] and "FIFO" in ep.metadata["recovery"][0]
 
 
 def test_info_never_prints_a_traceback(tmp_path, capsys):
@@ -360,15 +313,8 @@ def test_info_never_prints_a_traceback(tmp_path, capsys):
 
 # =============================================================== 4. cross-checked reading
 def _records(data: bytes, op: int) -> list[int]:
-    pos, out = 8, []
-    while pos + 9 <= len(data):
-        (n,) = struct.unpack_from("<Q", data, pos + 1)
-        if data[pos] == op:
-            out.append(pos)
-        if data[pos] == 0x02:
-            break
-        pos += 9 + n
-    return out
+    """Offsets of the top-level records with opcode ``op`` (the fuzzer's own MCAP walk)."""
+    return [off for off, _ in layout(data).of(op)]
 
 
 def _edit_mcap(b: Path, fn) -> None:
@@ -397,7 +343,7 @@ def test_a_flipped_chunk_index_time_loses_nothing_and_is_named(tmp_path, baselin
         d[at] ^= 0x10
     _edit_mcap(b, flip)
     ep = bag.read_episode(b)
-    assert _same(ep, baseline)
+    assert same_episode(ep, baseline)
     assert any("chunk index gives the chunk" in m for m in ep.metadata["index_mismatch"])
     verdict = _gate(ep)
     assert not verdict.passed and any(r.startswith("index mismatch:") for r in verdict.reasons)
@@ -421,7 +367,7 @@ def test_metadata_yaml_topics_never_make_a_stream_vanish(tmp_path, baseline, cha
             rows.remove(row)
     _edit_meta(b, edit)
     ep = bag.read_episode(b)
-    assert _same(ep, baseline) and ep.intrinsics is not None
+    assert same_episode(ep, baseline) and ep.intrinsics is not None
     assert any("/gopro/image_raw/compressed" in m or "/gopro/other" in m for m in ep.metadata["index_mismatch"])
     assert not any("stream missing" in r for r in _gate(ep).reasons)
 
@@ -430,7 +376,7 @@ def test_metadata_listing_a_file_twice_does_not_double_the_messages(tmp_path, ba
     b = _bag_copy(tmp_path)
     _edit_meta(b, lambda info: info.update(relative_file_paths=info["relative_file_paths"] * 2))
     ep = bag.read_episode(b)
-    assert _same(ep, baseline)
+    assert same_episode(ep, baseline)
     assert any("lists fruit_0000.mcap 2 times" in m for m in ep.metadata["index_mismatch"])
 
 
@@ -444,7 +390,7 @@ def test_a_duplicated_chunk_is_read_once_and_named(tmp_path, baseline):
         d[nxt:nxt] = d[a:nxt]
     _edit_mcap(b, dup)
     ep = bag.read_episode(b)
-    assert _same(ep, baseline)
+    assert same_episode(ep, baseline)
     assert any("byte-identical copies" in m for m in ep.metadata["index_mismatch"])
     assert not any("MemoryError" in r for r in _gate(ep).reasons)
 
@@ -514,7 +460,7 @@ def test_a_chunk_without_crc_among_checked_ones_is_named(tmp_path, baseline):
         d[at : at + 4] = b"\0\0\0\0"
     _edit_mcap(b, zero_crc)
     ep = bag.read_episode(b)
-    assert _same(ep, baseline)
+    assert same_episode(ep, baseline)
     assert any("carry no CRC" in m for m in ep.metadata["index_mismatch"])
 
 
@@ -539,16 +485,11 @@ def test_a_fifo_sidecar_is_refused_not_opened(tmp_path):
 
     (tmp_path / "truth.parquet").mkdir()
     os.mkfifo(tmp_path / "tactile_truth.npz")
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(20)
-    try:
+    with time_limit(20):
         with pytest.raises(RecordingError, match="is a directory"):
             read_truth(tmp_path)
         with pytest.raises(RecordingError, match="FIFO"):
             read_tactile_truth(tmp_path)
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
 
 
 def test_process_excludes_a_truncated_episode_with_its_reason(tmp_path):

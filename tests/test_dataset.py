@@ -297,8 +297,8 @@ def test_only_gate_passing_episodes_are_exported(exported, tmp_path):
     proc = _copy(exported[0], tmp_path)
     rep_path = proc / "aligned" / sync.SESSION_REPORT_FILE
     rep = json.loads(rep_path.read_text())
-    dropped = rep["training_episodes"].pop(1)
-    rep["failed"][dropped] = ["glove: dropout"]
+    dropped = rep["done"].pop(1)
+    rep["failed"][dropped] = "glove: dropout"
     rep_path.write_text(json.dumps(rep))
     info = dx.export_lerobot(proc, tmp_path / "out")
     prov = json.loads((tmp_path / "out" / dx.PROVENANCE_PATH).read_text())

@@ -3,7 +3,7 @@
 Every import counts, also those inside functions. Layers, lowest first (a module may import
 its own package and any lower layer; packages on the same layer never import each other):
 
-    0 foundation  errors, paths, device, parallel, folders, safety, __init__
+    0 foundation  errors, paths, device, parallel, folders, safety, reports, __init__
     1 io          recordings: streams, bag, session, record, drivers, info, truth; the feature contract
     2 bodies      human/robot hand models, glove calibration, arm IK   | process: sync, quality, denoise, calibration
     3 sim         simulated rig, tasks, robot platform, env            | retarget: F_H, F_R, arm, stage
@@ -23,7 +23,7 @@ import dexvitac_lib
 PKG_DIR = Path(dexvitac_lib.__file__).parent
 RANK = {"foundation": 0, "io": 1, "bodies": 2, "process": 2, "sim": 3, "retarget": 3, "dataset": 4, "figures": 4,
         "models": 5, "train": 6, "testing": 6, "eval": 7, "apps": 8}
-FOUNDATION = {"errors", "paths", "device", "parallel", "folders", "safety"}
+FOUNDATION = {"errors", "paths", "device", "parallel", "folders", "safety", "reports"}
 APPS = {"pipeline", "reproduce", "viewer", "__main__"}
 
 

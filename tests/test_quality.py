@@ -113,10 +113,7 @@ def test_a_batch_with_faults_processes_the_rest():
     episodes["ok_a"], episodes["ok_b"] = clean(30, 3.0), clean(31, 3.0)
     verdicts = {n: quality.check_episode(ep, name=n) for n, ep in episodes.items()}
     assert {n for n, v in verdicts.items() if v.passed} == {"ok_a", "ok_b"}
-    report = {"passed": [n for n, v in verdicts.items() if v.passed],
-              "failed": {n: v.reasons for n, v in verdicts.items() if not v.passed}}
-    assert quality.training_episodes(report) == ["ok_a", "ok_b"]
-    assert all(report["failed"][f.__name__] for f in FAULTS)
+    assert all(verdicts[f.__name__].reasons for f in FAULTS)
 
 
 def test_burst_delivery_is_not_a_duplicate():

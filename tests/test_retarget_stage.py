@@ -11,6 +11,7 @@ from dexvitac_lib.io import bag
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.retarget import robot_names
 from dexvitac_lib.retarget.human import ergonomics_to_joints, f_h, frozen_frames, human_kinematics
+from dexvitac_lib.reports import StageReport
 from dexvitac_lib.retarget.stage import (ArmCalibration, Retargeter, hand_columns, retarget_columns, retarget_episode, retarget_session)
 from dexvitac_lib.sim import world
 from dexvitac_lib.bodies.human_hand import JOINT_LIMITS_RAD, PINCH_POSES_DEG, HandParams, HumanHand
@@ -213,12 +214,13 @@ def test_cli_retargets_a_session(tmp_path):
     for eid in ("demo_0000", "demo_0001"):  # the second was never aligned
         sess.add(EpisodeRecord(eid, "pipetting", "lab", "op1", T0, T0 + 1, 1e-9, "success", eid))
     sess.save()
+    # an alignment report as written before StageReport (read back all the same)
     (tmp_path / "aligned" / "session_report.json").write_text(json.dumps({"session_dir": str(tmp_path / "session")}))
     assert main(["retarget", str(tmp_path / "aligned"), "--robot", "inspire_xarm6", "--out", str(tmp_path / "rt")]) == 0
-    rep = json.loads((tmp_path / "rt" / "retarget_report.json").read_text())
-    status = {e["episode_id"]: e["status"] for e in rep["episodes"]}
+    rep = StageReport.from_json((tmp_path / "rt" / "retarget_report.json").read_text())
+    status = {e["episode_id"]: e["status"] for e in rep.details}
     assert status == {"demo_0000": "retargeted", "demo_0001": "missing"}
-    assert rep["totals"]["frames"] == 12 and rep["failed"] == {}
+    assert rep.summary["totals"]["frames"] == 12 and rep.failed == {} and rep.done == ["demo_0000"]
     df = pd.read_parquet(tmp_path / "rt" / "demo_0000" / "retargeted.parquet")
     assert list(df.columns) == ISSUE_COLUMNS
     assert json.loads((tmp_path / "rt" / "demo_0000" / "retarget_report.json").read_text())["calibration"][

@@ -238,21 +238,21 @@ def test_align_session_parallel_reports_failures(tmp_path):
     sess.add(session.EpisodeRecord("broken", "pipetting", "sim", "op", 0, 1, 1.0, "success", "broken"))
     sess.save()
     rep = sync.align_session(sess.root, tmp_path / "aligned", "offset", workers=2, progress=False)
-    assert rep["training_episodes"] == ["ep0", "ep1"]
-    assert set(rep["failed"]) == {"broken"} and rep["failed"]["broken"]
+    assert rep.done == ["ep0", "ep1"]
+    assert set(rep.failed) == {"broken"} and rep.failed["broken"]
     for k in ("ep0", "ep1"):
         table, report = aligned.read_aligned(tmp_path / "aligned" / k)
         assert report["has_truth"] and report["streams"]["pose"]["abs_error_ms"]["p95"] < 8.34
-    assert json.loads((tmp_path / "aligned" / sync.SESSION_REPORT_FILE).read_text())["failed"]["broken"]
+    assert sync.read_session_report(tmp_path / "aligned") == rep
     # the next stage reads these files: aligned -> denoised, with metrics from the truth
     from dexvitac_lib.process import denoise
 
     drep = denoise.denoise_aligned(tmp_path / "aligned", tmp_path / "denoised", workers=1, progress=False)
-    assert not drep["failed"] and len(drep["episodes"]) == 2
+    assert not drep.failed and drep.done == ["ep0", "ep1"]
     arrays = denoise.read_denoised(tmp_path / "denoised" / "ep0")
     n = len(aligned.read_aligned(tmp_path / "aligned" / "ep0")[0])
     assert arrays["force"].shape == (n, 5, 8, 16) and (arrays["force"] >= 0).all()
-    m = drep["episodes"][0]["metrics"]
+    m = drep.details[0]["metrics"]
     assert m["dynamic"]["ghost_fpr"] < m["raw"]["ghost_fpr"]
 
 
@@ -280,8 +280,8 @@ def sample_errors(tmp_path_factory) -> Callable[[str], dict[str, dict[str, float
             root, out = _sample_session(), tmp_path_factory.mktemp(method)
             rep = sync.align_session(root, out, method, workers=2, progress=False)
             reports = [aligned.read_aligned(out / e["episode_id"])[1]
-                       for e in rep["episodes"] if e["status"] == "aligned"]
-            assert reports, rep["failed"]
+                       for e in rep.details if e["status"] == "aligned"]
+            assert reports, rep.failed
             assert all(r["has_truth"] for r in reports), "the sample must carry its ground truth"
             cache[method] = sync.summarise_errors(reports)
         return cache[method]

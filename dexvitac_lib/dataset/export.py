@@ -68,6 +68,7 @@ import pyarrow.parquet as pq
 
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.io.features import (ACTION_LAYOUTS, EE_COLUMNS, ENV_STATE_KEY, FORCE_TARGET_COLUMNS, FORCE_TARGET_KEY, IMAGE_KEY)
+from dexvitac_lib.reports import StageReport
 from dexvitac_lib.safety import check_owned
 from dexvitac_lib.io.streams import STRETCH_SPREAD, TACTILE_FRAME_HZ, TACTILE_SHAPE, stretch_spread
 from dexvitac_lib.process.layout import POINTER_FILE, ProcessedLayout, _read_json, processed_layout
@@ -266,9 +267,9 @@ def check_finite(frames: EpisodeFrames) -> None:
 
 def passing_episodes(layout: ProcessedLayout) -> list[str]:
     """Episode ids that passed the quality gate (the alignment's session report)."""
-    from dexvitac_lib.process import quality, sync
+    from dexvitac_lib.process import sync
 
-    return quality.training_episodes(_read_json(layout.aligned / sync.SESSION_REPORT_FILE))
+    return sync.read_session_report(layout.aligned).done
 
 
 def iter_export_episodes(layout: ProcessedLayout, exclude: Iterable[str] = ()) -> Iterator[EpisodeFrames]:
@@ -504,7 +505,7 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
         environment_state: add the flat ``observation.environment_state`` (tactile + hand
         state, with stats) for LeRobot's own policies.
     Returns:
-        the info.json dict.
+        the info.json dict (the stage's report: :func:`export_report`).
     Raises:
         ConfigError: unsafe target or names; RecordingError: bad inputs, NaN features,
         no passing episode.
@@ -628,6 +629,17 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     else:
         tmp.rename(target)
     return info
+
+
+def export_report(dataset: str | Path) -> StageReport:
+    """The export stage's :class:`~dexvitac_lib.reports.StageReport`, read from a complete
+    export: ``done`` the exported episodes (in dataset order), ``failed`` the passing
+    episodes left out with their reasons (``exclude`` and the session index's refusals),
+    ``summary`` total_episodes, total_frames, robot_type and codebase_version."""
+    root = check_complete(dataset)
+    info, prov = _read_json(root / INFO_PATH), _read_json(root / PROVENANCE_PATH)
+    return StageReport("export", done=[e["episode_id"] for e in prov.get("episodes", [])], failed=prov.get("excluded", {}),
+                       summary={k: info.get(k) for k in ("total_episodes", "total_frames", "robot_type", "codebase_version")})
 
 
 def is_export(folder: Path) -> bool:

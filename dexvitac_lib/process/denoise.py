@@ -56,6 +56,7 @@ import numpy as np
 
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.reports import StageReport
 from dexvitac_lib.safety import check_disjoint
 from dexvitac_lib.io.streams import NEWTONS_PER_COUNT, TACTILE_FRAME_HZ, TACTILE_SHAPE
 from dexvitac_lib.process import aligned
@@ -459,10 +460,11 @@ def _job(args: tuple) -> dict[str, Any]:
 
 
 def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: DenoiseConfig | None = None,
-                    variant: str = "dynamic", workers: int = 2, progress: bool = True) -> dict[str, Any]:
+                    variant: str = "dynamic", workers: int = 2, progress: bool = True) -> StageReport:
     """Denoise every ``aligned_root/<episode_id>/`` into ``out_root/<episode_id>/``.
 
-    Returns ``{"episodes": [per-episode reports / errors], "failed": {id: error}}`` and
+    Returns the stage's :class:`~dexvitac_lib.reports.StageReport` (``details``: the
+    per-episode reports / errors; ``failed``: {id: error}; ``summary``: variant) and
     writes it as ``out_root/denoise_report.json``.
     """
     root, out = Path(aligned_root), Path(out_root)
@@ -470,9 +472,11 @@ def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: Deno
     dirs = sorted(p.parent for p in root.glob("*/aligned.parquet"))
     jobs = [(d.name, str(d), str(out / d.name), config, variant) for d in dirs]
     results = map_episodes(_job, jobs, workers, "denoise", progress)
-    report = {"episodes": results, "failed": {r["episode_id"]: r["error"] for r in results if r["status"] == "error"}}
+    report = StageReport("denoise", done=[r["episode_id"] for r in results if r["status"] == "denoised"],
+                         failed={r["episode_id"]: r["error"] for r in results if r["status"] == "error"},
+                         summary={"variant": variant}, details=results)
     out.mkdir(parents=True, exist_ok=True)
-    (out / DENOISE_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
+    (out / DENOISE_REPORT_FILE).write_text(report.to_json())
     return report
 
 

@@ -54,7 +54,7 @@ def processed_layout(root: str | Path) -> ProcessedLayout:
             raise RecordingError(pointer, f"unreadable ({exc})") from None
         session_dir, robot = doc.get("session_dir"), doc.get("robot")
     if session_dir is None and (aligned / sync.SESSION_REPORT_FILE).exists():
-        session_dir = _read_json(aligned / sync.SESSION_REPORT_FILE).get("session_dir")
+        session_dir = sync.read_session_report(aligned).summary.get("session_dir")
     if session_dir is None:
         raise RecordingError(root, f"no {POINTER_FILE} and no alignment session report: which session was processed?")
     session_path = Path(session_dir)

@@ -5,7 +5,7 @@
 the stream) plus ``warnings`` (noted, not failing) and ``stats`` (the numbers behind
 them). :func:`~dexvitac_lib.process.sync.align_session` gates every episode of a session (its
 ``session_report.json``); failing episodes are listed with their reasons, never dropped
-silently, and :func:`training_episodes` is what a training export may use.
+silently, and its ``done`` episodes are what a training export may use.
 
 Checks, per stream (``host_ns`` stamps in bag order):
     * missing or empty stream;
@@ -292,10 +292,3 @@ def _read_report(md: dict[str, Any], cfg: QualityConfig, fail: list[str], warn: 
     note("index mismatch", [m.removeprefix("index mismatch: ") for m in md.get("index_mismatch", [])],
          cfg.allow_index_mismatch)
 
-
-def training_episodes(report: dict[str, Any]) -> list[str]:
-    """Episode ids a training export may use: those that passed (from
-    :func:`~dexvitac_lib.process.sync.align_session`'s report)."""
-    if "training_episodes" in report:
-        return list(report["training_episodes"])
-    return list(report["passed"])

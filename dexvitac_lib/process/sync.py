@@ -76,6 +76,7 @@ import pandas as pd
 
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.reports import StageReport
 from dexvitac_lib.process.quality import estimated_drops
 from dexvitac_lib.safety import check_disjoint
 from dexvitac_lib.io.streams import ERGONOMICS, STREAMS, TACTILE_FRAME_HZ, Episode
@@ -645,7 +646,7 @@ def align_loaded(episode: Episode, out_dir: str | Path, method: str = "paper", c
 
     The quality verdict goes into the report (``quality``); the episode is aligned even
     when it fails the gate, so that it can be inspected, but the session report keeps it
-    out of ``training_episodes``.
+    out of the stage report's ``done``.
     """
     from dexvitac_lib.process import quality
 
@@ -713,13 +714,15 @@ def pool_latencies(diags: list[dict[str, dict[str, Any]]], pairs: tuple[tuple[st
 
 def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "paper", workers: int = 2,
                   progress: bool = True, config: SyncConfig | None = None, quality_config=None,
-                  pool: bool = True, calibration: str | Path | None = None) -> dict[str, Any]:
+                  pool: bool = True, calibration: str | Path | None = None) -> StageReport:
     """Align every episode of a session in parallel; write ``out_dir/session_report.json``.
 
-    Each episode goes to ``out_dir/<episode_id>/``. The session report lists every
-    episode with its status ("aligned" / "error"), gate verdict and reasons;
-    ``training_episodes`` holds only those aligned *and* passing the gate; ``failed``
-    maps each excluded episode to its reasons.
+    Each episode goes to ``out_dir/<episode_id>/``. Returns (and writes) the stage's
+    :class:`~dexvitac_lib.reports.StageReport`: ``details`` lists every episode with its
+    status ("aligned" / "error"), gate verdict and reasons; ``done`` holds only those
+    aligned *and* passing the gate; ``failed`` maps each excluded episode to its reasons
+    (one line); ``summary``: method, session_dir, pooled_latency_ns (None unless pooled),
+    calibration (when given).
 
     Args:
         session_dir: folder with session.json; out_dir: output root; method: "paper" /
@@ -754,18 +757,30 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     jobs = [(r.episode_id, str(sess.episode_dir(r)), str(out / r.episode_id), method, config, quality_config)
             for r in sess.episodes]
     results = map_episodes(_episode_job, jobs, workers, f"align ({method})", progress)
-    report = {
-        "method": method,
-        "session_dir": str(session_dir),
-        "pooled_latency_ns": pooled,
-        **({} if calibration is None else {"calibration": str(calibration)}),
-        "episodes": results,
-        "training_episodes": [r["episode_id"] for r in results if r["status"] == "aligned" and r["passed"]],
-        "failed": {**{k: [f"refused by the session index: {v}"] for k, v in sess.rejected.items()},
-                   **{r["episode_id"]: r["reasons"] for r in results if not (r["status"] == "aligned" and r["passed"])}},
-    }
-    (out / SESSION_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True, default=_json_default))
+    summary = {"method": method, "session_dir": str(session_dir), "pooled_latency_ns": pooled,
+               **({} if calibration is None else {"calibration": str(calibration)})}
+    report = StageReport(
+        "align", done=[r["episode_id"] for r in results if r["status"] == "aligned" and r["passed"]],
+        failed={**{k: f"refused by the session index: {v}" for k, v in sess.rejected.items()},
+                **{r["episode_id"]: r["reasons"] for r in results if not (r["status"] == "aligned" and r["passed"])}},
+        summary=summary, details=results)
+    (out / SESSION_REPORT_FILE).write_text(json.dumps(report.to_dict(), indent=2, sort_keys=True, default=_json_default))
     return report
+
+
+def read_session_report(aligned_root: str | Path) -> StageReport:
+    """The alignment stage's report, ``aligned_root/session_report.json`` (``done``: the
+    episodes that passed the quality gate; ``summary``: method, session_dir,
+    pooled_latency_ns, calibration)."""
+    path = Path(aligned_root) / SESSION_REPORT_FILE
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise RecordingError(path, f"unreadable alignment report ({exc})") from None
+    try:
+        return StageReport.from_dict(doc, "align")
+    except ConfigError as exc:
+        raise RecordingError(path, str(exc)) from None
 
 
 def summarise_errors(reports: list[dict[str, Any]]) -> dict[str, dict[str, float]]:

@@ -52,6 +52,8 @@ from dexvitac_lib.io import features
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.io.features import EE_COLUMNS
 from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.process.sync import SESSION_REPORT_FILE, read_session_report
+from dexvitac_lib.reports import StageReport
 from dexvitac_lib.bodies.arm_ik import ArmIK
 from dexvitac_lib.retarget.arm import incremental_ee_poses
 from dexvitac_lib.retarget.human import f_h, frozen_frames
@@ -459,7 +461,7 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
                      out_dir: str | Path | None = None, progress: bool = True, *,
                      calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibrations: dict[str, GloveCalibration] | None = None,
-                     config: RetargetConfig = RetargetConfig(), workers: int = 1) -> dict[str, Any]:
+                     config: RetargetConfig = RetargetConfig(), workers: int = 1) -> StageReport:
     """Retarget every aligned episode of a session into ``out_dir/<episode_id>/``.
 
     Args:
@@ -472,8 +474,12 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         glove_calibrations: operator name -> glove calibration (others nominal).
         workers: episodes in parallel (processes; 1 = here).
     Returns:
-        the session report (``out_dir/retarget_report.json``): per episode status and
-        counts, ``totals`` of every flag, ``failed`` {episode_id: reason}.
+        the stage's :class:`~dexvitac_lib.reports.StageReport`, also written as
+        ``out_dir/retarget_report.json``: ``details`` per episode status and counts,
+        ``failed`` {episode_id: reason}, ``summary``: robot, session_dir, aligned_root and
+        ``totals`` of frames and every flag. Episodes with no aligned output are in
+        ``details`` as "missing" and in neither ``done`` nor ``failed`` (the alignment
+        stage reported them).
     """
     from dexvitac_lib.io.session import load_session
 
@@ -482,11 +488,10 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
     if out_dir is None:
         raise ConfigError("retarget_session: out_dir is required")
     if session_dir is None:
-        rep = root / "session_report.json"
         try:
-            session_dir = json.loads(rep.read_text())["session_dir"]
-        except (OSError, ValueError, KeyError):
-            raise ConfigError(f"{root}: no session_dir in {rep.name}; pass the session (--session)") from None
+            session_dir = read_session_report(root).summary["session_dir"]
+        except (RecordingError, KeyError):
+            raise ConfigError(f"{root}: no session_dir in {SESSION_REPORT_FILE}; pass the session (--session)") from None
     sess = load_session(session_dir)
     if isinstance(calibration, (str, Path)):
         calibration = ArmCalibration.load(calibration)
@@ -504,16 +509,18 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
                             "reason": "not aligned"})
     results += map_episodes(_episode_job, jobs, workers, f"retarget ({robot})", progress)
     done = [r for r in results if r["status"] == "retargeted"]
-    report = {"robot": robot, "session_dir": str(session_dir), "aligned_root": str(root), "episodes": results,
-              "totals": {k: int(sum(r[k] for r in done)) for k in ("frames", *FLAG_COLUMNS)},
-              "failed": {r["episode_id"]: r["reason"] for r in results if r["status"] == "error"}}
+    report = StageReport(
+        "retarget", done=[r["episode_id"] for r in done],
+        failed={r["episode_id"]: r["reason"] for r in results if r["status"] == "error"},
+        summary={"robot": robot, "session_dir": str(session_dir), "aligned_root": str(root),
+                 "totals": {k: int(sum(r[k] for r in done)) for k in ("frames", *FLAG_COLUMNS)}}, details=results)
     out.mkdir(parents=True, exist_ok=True)
-    (out / REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    (out / REPORT_FILE).write_text(report.to_json() + "\n")
     return report
 
 
 def retarget_aligned(aligned_root: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6", workers: int = 1,
-                     progress: bool = True, session_dir: str | Path | None = None, **kw: Any) -> dict[str, Any]:
+                     progress: bool = True, session_dir: str | Path | None = None, **kw: Any) -> StageReport:
     """:func:`retarget_session` with the argument order of the other stages' ``*_aligned``
     entry points (the session found from the aligned root's report)."""
     return retarget_session(aligned_root, session_dir, robot, out_dir, progress, workers=workers, **kw)

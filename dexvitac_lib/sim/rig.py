@@ -30,7 +30,7 @@ import json
 import math
 import time
 import zlib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -96,18 +96,13 @@ class RigConfig:
 
 
 @dataclass
-class EpisodeResult:
-    """What one simulated episode produced.
+class EpisodeOutcome:
+    """What was run and how it ended, shared by a simulated and a written episode.
 
     Attributes:
         task, seed, operator: what was run.
         success, reason: the task's judgement.
         hidden: the task's hidden physical parameters.
-        duration_s: simulated length of the episode (s).
-        counts: stream -> messages written to the bag.
-        dropped: stream -> samples lost between device and host.
-        bag_dir: the episode's bag directory.
-        wall_s: wall-clock seconds the episode took (not written to any file).
     """
 
     task: str
@@ -116,6 +111,20 @@ class EpisodeResult:
     success: bool
     reason: str
     hidden: dict[str, Any]
+
+
+@dataclass
+class EpisodeResult(EpisodeOutcome):
+    """What one simulated episode produced: its :class:`EpisodeOutcome` and
+
+    Attributes:
+        duration_s: simulated length of the episode (s).
+        counts: stream -> messages written to the bag.
+        dropped: stream -> samples lost between device and host.
+        bag_dir: the episode's bag directory.
+        wall_s: wall-clock seconds the episode took (not written to any file).
+    """
+
     duration_s: float
     counts: dict[str, int]
     dropped: dict[str, int]
@@ -201,17 +210,11 @@ def run_episode(task_name: str, seed: int, bag_dir: str | Path, *, camera: bool 
 
 
 @dataclass
-class SimulatedEpisode:
+class SimulatedEpisode(EpisodeOutcome):
     """One episode simulated but not yet written (picklable: a worker process makes it,
     the session writes it). Host stamps are relative to a host epoch of 0; the session
     clock is added by :func:`write_episode`."""
 
-    task: str
-    seed: int
-    operator: str
-    success: bool
-    reason: str
-    hidden: dict[str, Any]
     scene: dict[str, Any]
     operator_style: dict[str, Any]
     camera_size: tuple[int, int] | None
@@ -298,9 +301,9 @@ def write_episode(sim: SimulatedEpisode, bag_dir: str | Path, start_ns: int | No
     intr = FisheyeIntrinsics.equidistant(*sim.camera_size) if sim.camera_size else None
     stats = record.record_offline([_SampleList(s, samples[s]) for s in streams], bag_dir, intr)
     _write_truth(bag_dir, stamps, sim.record)
+    outcome = {f.name: getattr(sim, f.name) for f in fields(EpisodeOutcome)}
     result = EpisodeResult(
-        task=sim.task, seed=sim.seed, operator=sim.operator, success=sim.success, reason=sim.reason,
-        hidden=sim.hidden, duration_s=sim.record.end_ns / _NS,
+        **outcome, duration_s=sim.record.end_ns / _NS,
         counts={s: int(stats.counts.get(s, 0)) for s in streams},
         dropped={s: int(stamps[s].dropped.sum()) for s in streams}, bag_dir=bag_dir, wall_s=sim.wall_s)
     _write_sidecar(bag_dir, result, sim)
