@@ -113,3 +113,28 @@ def test_a_bad_index_entry_is_refused_alone(tmp_path, text, key, match):
     s = load_session(tmp_path)
     assert s.episodes == [] and list(s.rejected) == [key]
     assert re.search(match, s.rejected[key])
+
+
+def test_subset_session_copies_the_chosen_episodes_once(tmp_path):
+    from dexvitac_lib.io.session import subset_session
+
+    src = collect_synthetic("pipetting", 3, 0, tmp_path / "src", duration_s=0.5, camera_size=(32, 24))
+    ids = [r.episode_id for r in src.episodes]
+    sub = subset_session(src.root, tmp_path / "sub", [ids[2], ids[0]])
+    assert [r.episode_id for r in sub.episodes] == [ids[0], ids[2]]  # in the source's order
+    assert load_session(tmp_path / "sub").episodes == sub.episodes and sub.extra == src.extra
+    for r in sub.episodes:  # whole bag folders, file times kept
+        a, b = src.episode_dir(r), sub.episode_dir(r)
+        files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+        assert files and files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+        assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
+        assert all((a / f).stat().st_mtime_ns == (b / f).stat().st_mtime_ns for f in files)
+    stamp = (tmp_path / "sub" / "session.json").stat().st_mtime_ns
+    assert subset_session(src.root, tmp_path / "sub", [ids[0], ids[2]]).episodes == sub.episodes
+    assert (tmp_path / "sub" / "session.json").stat().st_mtime_ns == stamp  # nothing rewritten
+    with pytest.raises(ConfigError, match="other episodes"):
+        subset_session(src.root, tmp_path / "sub", [ids[1]])
+    with pytest.raises(ConfigError, match="no episode"):
+        subset_session(src.root, tmp_path / "other", ["nope"])
+    with pytest.raises(ConfigError, match="inside the session"):
+        subset_session(src.root, src.root / "sub", ids[:1])

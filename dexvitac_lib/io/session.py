@@ -186,6 +186,42 @@ def load_session(path: str | Path) -> Session:
     return Session(root, records, extra, rejected)
 
 
+def subset_session(source: str | Path, out_dir: str | Path, episode_ids: Iterable[str]) -> Session:
+    """A session in ``out_dir`` with copies of some episodes of ``source``: their bag
+    folders with every sidecar (file times kept), in the source's order, and the index's
+    other keys. A quick look at a few episodes runs the stages on it.
+
+    An ``out_dir`` already holding exactly these episodes is returned as it is, nothing
+    rewritten, so the stages' fingerprints of an earlier run still match.
+
+    Raises:
+        ConfigError: an id not in ``source``; ``out_dir`` inside ``source``, or holding a
+        session of other episodes.
+    """
+    import shutil
+
+    from dexvitac_lib.safety import check_disjoint
+
+    src, out = load_session(source), Path(out_dir)
+    check_disjoint([src.root], out, input_what="session")
+    want = set(episode_ids)
+    missing = sorted(want - {r.episode_id for r in src.episodes})
+    if missing:
+        raise ConfigError(f"{src.root}: no episode {missing} in the session")
+    records = [r for r in src.episodes if r.episode_id in want]
+    if (out / SESSION_FILE).exists():
+        have = load_session(out)
+        if have.episodes == records:
+            return have
+        raise ConfigError(f"{out} holds a session of other episodes: choose another folder")
+    sess = Session.create(out, src.extra)
+    for r in records:  # session.json last: a copy cut short is no session, and is redone
+        shutil.copytree(src.episode_dir(r), sess.episode_dir(r), dirs_exist_ok=True)
+        sess.add(r)
+    sess.save()
+    return sess
+
+
 def _record(entry: Any, i: int, root: Path, ids: list[Any]) -> tuple[EpisodeRecord | None, str | None]:
     """One index entry as a record, or why it is refused."""
     if not isinstance(entry, dict):
