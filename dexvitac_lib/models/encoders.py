@@ -22,6 +22,7 @@ from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.io.streams import TACTILE_SHAPE
 
 N_PADS, PAD_ROWS, PAD_COLS = TACTILE_SHAPE
+NATIVE_CONV_MAX_PADS = 10  # PadCNN batches of at most this many pads skip oneDNN (see PadCNN.forward)
 
 
 @dataclass(frozen=True)
@@ -70,7 +71,17 @@ class PadCNN(nn.Module):
             nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(c3, out_dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        if x.shape[0] > NATIVE_CONV_MAX_PADS or x.device.type != "cpu":
+            return self.net(x)
+        # a few pads (inference at batch 1-2): oneDNN's per-call set-up costs more than these
+        # 8x16 convolutions (measured 0.6 vs 0.3 ms for 5 pads, but 1.0 vs 2.5 ms for 40), so the
+        # native kernel computes the same convolution here
+        mkldnn = torch.backends.mkldnn
+        was = mkldnn.set_flags(False, None, None, None)[0]  # only the enabled flag (the others warn)
+        try:
+            return self.net(x)
+        finally:
+            mkldnn.set_flags(was, None, None, None)
 
 
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:

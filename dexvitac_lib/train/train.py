@@ -239,7 +239,9 @@ def make_optimizer(policy: ACTPolicy) -> torch.optim.Optimizer:
     touch = [p for p in policy.parameters() if p.requires_grad and id(p) in touch_ids]
     if touch:
         groups.append({"params": touch, "lr": cfg.lr_touch})
-    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
+    # fused: one kernel over every tensor instead of ~10 small ops per parameter tensor (the
+    # per-tensor loop was ~15 % of a CPU step of the default config); same AdamW update
+    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay, fused=True)
 
 
 # =========================================================================== validation
@@ -269,7 +271,7 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Mappin
     loss, parts = model(batch)
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip, foreach=True)
     opt.step()
     return loss, parts
 

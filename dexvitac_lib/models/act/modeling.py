@@ -118,6 +118,7 @@ class ACTPolicy(nn.Module):
         self.decoder = nn.TransformerDecoder(dec_layer, cfg.n_decoder_layers, norm=nn.LayerNorm(d))
         self.action_out = nn.Linear(d, cfg.action_dim)
         self._visual_encoder = None
+        self._sa_cache: tuple[tuple, torch.Tensor] | None = None
         self.reset()
 
     # ------------------------------------------------------------------ modes
@@ -166,8 +167,29 @@ class ACTPolicy(nn.Module):
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """Observation tokens -> normalised action chunk (B, H, A), through every decoder layer."""
         memory = self.encoder(tokens)
-        queries = self.queries.expand(tokens.shape[0], -1, -1)
-        return self.action_out(self.decoder(queries, memory))
+        b = tokens.shape[0]
+        if self.training or torch.is_grad_enabled():
+            return self.action_out(self.decoder(self.queries.expand(b, -1, -1), memory))
+        # inference: the first layer's self-attention sees only the learned queries, so it is
+        # the same for every observation; it is computed once (per weight version) and reused
+        first = self.decoder.layers[0]
+        x = self._query_self_attention().expand(b, -1, -1)
+        x = x + first._mha_block(first.norm2(x), memory, None, None)
+        x = x + first._ff_block(first.norm3(x))
+        for layer in self.decoder.layers[1:]:
+            x = layer(x, memory)
+        return self.action_out(self.decoder.norm(x))
+
+    def _query_self_attention(self) -> torch.Tensor:
+        """queries + SA_0(norm1_0(queries)) (1, H, d), cached; refreshed when any weight it reads
+        changes (an optimiser step or a load bumps the tensors' version counters)."""
+        first = self.decoder.layers[0]
+        params = (self.queries, *first.norm1.parameters(), *first.self_attn.parameters())
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        if self._sa_cache is None or self._sa_cache[0] != key:
+            q = self.queries.detach()
+            self._sa_cache = (key, q + first._sa_block(first.norm1(q), None, None))
+        return self._sa_cache[1]
 
     def posterior(self, state_n: torch.Tensor, action_n: torch.Tensor, is_pad: torch.Tensor):
         """CVAE encoder: normalised state (B,S), chunk (B,H,A), pad mask (B,H) -> mu, logvar (B, latent)."""
@@ -206,7 +228,7 @@ class ACTPolicy(nn.Module):
         return recon + cfg.kl_weight * kl, {"recon": recon.detach(), "kl": kl.detach()}
 
     # ------------------------------------------------------------------ inference
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_action_chunk(self, obs: Mapping[str, Any]) -> torch.Tensor:
         """Observations (dataset layout, raw units, batched or not) -> chunk (B, H, A), raw units."""
         batch = self._as_batch(obs)
@@ -220,7 +242,7 @@ class ACTPolicy(nn.Module):
                            if self.cfg.temporal_ensemble_coeff is not None else None)
         self._queue: deque[torch.Tensor] = deque()
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def select_action(self, obs: Mapping[str, Any]) -> torch.Tensor:
         """The action (B, A) to execute now, raw units.
 
