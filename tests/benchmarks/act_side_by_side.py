@@ -118,7 +118,8 @@ def run_lerobot(args) -> dict:
     pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
     ds = LeRobotDataset("local/dexvitac", root=args.dataset, video_backend="pyav",
                         delta_timestamps={"action": [k / meta.fps for k in range(args.chunk)]})
-    opt = torch.optim.AdamW(policy.get_optim_params(), lr=cfg.optimizer_lr, weight_decay=cfg.optimizer_weight_decay)
+    optim_cfg = cfg.get_optimizer_preset()  # what lerobot-train builds: AdamW, grad-norm clip 10
+    opt = optim_cfg.build(policy.get_optim_params())
     idx = _frame_indices(meta.total_frames, args.batch, args.steps + 2)
     t = time.perf_counter()
     raw = [torch.utils.data.default_collate([ds[int(i)] for i in b]) for b in idx]
@@ -130,13 +131,12 @@ def run_lerobot(args) -> dict:
         loss, _ = policy.forward(b)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm if hasattr(
-            cfg, "optimizer_grad_clip_norm") else 10.0)
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), optim_cfg.grad_clip_norm)
         opt.step()
 
     res = _time_steps(step, batches)
     policy.eval()
-    one = {k: (v[:1] if torch.is_tensor(v) else v[:1]) for k, v in batches[0].items()}
+    one = {k: v[:1] for k, v in batches[0].items() if k.startswith("observation")}
     res.update(_time_inference(lambda: policy.predict_action_chunk(one), args.infer))
     import lerobot
 

@@ -1,7 +1,8 @@
 """Benchmark of the ACT policy against LeRobot's ACT, side by side in one run (issue #14;
 prints figures, asserts nothing about speed). Run:
 
-    DEXVITAC_LEROBOT_PYTHON=/path/to/lerobot_venv/bin/python \\
+    python -m venv ../lerobot_venv && ../lerobot_venv/bin/pip install lerobot==0.4.4   # once, a few GB
+    DEXVITAC_LEROBOT_PYTHON=../lerobot_venv/bin/python \\
         pytest tests/benchmarks/test_bench_act.py -m benchmarks -s
 
 - Dataset: ``DEXVITAC_BENCH_ACT_DATASET`` (a LeRobot v3.0 export made with

@@ -138,7 +138,10 @@ class ACTPolicy(nn.Module):
     # ------------------------------------------------------------------ tokens
     def hand_state(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """h_t (B, hand_dim), raw: the configured entries of ``hand_key``."""
-        return batch[self.cfg.hand_key][..., list(self.cfg.hand_indices)]
+        idx = self.cfg.hand_indices
+        if idx and idx == tuple(range(idx[0], idx[0] + len(idx))):  # contiguous (the usual layout): a view, no gather
+            return batch[self.cfg.hand_key][..., idx[0]: idx[0] + len(idx)]
+        return batch[self.cfg.hand_key][..., list(idx)]
 
     def observation_tokens(self, batch: Mapping[str, torch.Tensor], latent: torch.Tensor) -> torch.Tensor:
         """(B, n_tokens, d): [z, z_v, (z_x, (fingers), z_h), state, (task)] + positions."""
