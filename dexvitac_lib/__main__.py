@@ -370,6 +370,7 @@ def _train(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--visual-features", type=Path, default=None,
                    help="precomputed (total_frames, D) features (safetensors 'features'); default: the frozen encoder")
     p.add_argument("--resume", action="store_true", help="continue OUT/last (bit-exact)")
+    p.add_argument("--threads", type=int, default=1, help="CPU intra-op threads per process (see train.run_cli)")
 
     def run(args: argparse.Namespace) -> int:
         from dexvitac_lib.train.train import run_cli

@@ -475,7 +475,15 @@ def policy_config_from_args(args) -> ACTConfig:
 
 
 def run_cli(args) -> int:
-    """``python -m dexvitac_lib train`` (arguments: see ``__main__``)."""
+    """``python -m dexvitac_lib train`` (arguments: see ``__main__``).
+
+    On the CPU the step runs ``--threads`` intra-op threads (default 1, as torchrun's
+    OMP_NUM_THREADS=1): the default sizes make a step many small ops, where OpenMP threads
+    spin more than they compute (2 threads on the shared 2-core machine: 2.6x the wall time
+    and 5x the CPU time of 1 thread per step)."""
+    if int(getattr(args, "threads", 1)) < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(int(getattr(args, "threads", 1)))
     cfg = policy_config_from_args(args)
     if args.visual_features is not None:
         visual, fingerprint = load_visual_features(args.visual_features), Path(args.visual_features).name
