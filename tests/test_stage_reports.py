@@ -87,3 +87,20 @@ def test_a_marker_of_before_stage_reports_is_read(tmp_path):
     assert pipeline.read_marker(d) == StageReport("denoise", failed={"e1": "ValueError: bad"})
     with pytest.raises(RecordingError, match="not complete"):
         pipeline.read_marker(tmp_path)
+
+
+def test_cli_prints_each_failed_episode_on_one_line(tmp_path, capsys):
+    from dexvitac_lib.__main__ import main
+
+    session = make_session(tmp_path / "session", episodes=1, duration_s=1.5, seed=5)
+    sess = load_session(session)
+    (episode,) = [r.episode_id for r in sess.episodes]
+    sess.add(EpisodeRecord("broken", "pipetting", "sim", "op", 0, 1, 1.0, "success", "broken"))
+    sess.save()
+    assert main(["align", str(session), "--out", str(tmp_path / "aligned"), "--workers", "1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "aligned 2 episodes (paper)" in out[0] and "1 pass the quality gate, 1 excluded" in out[0]
+    assert len(out) == 2 and out[1].startswith("  excluded broken: ")
+    assert main(["denoise", str(tmp_path / "aligned"), "--out", str(tmp_path / "denoised"), "--workers", "1"]) == 0
+    assert capsys.readouterr().out.startswith(f"denoised 1 episodes -> {tmp_path / 'denoised'} (0 failed)")
+    assert StageReport.from_json((tmp_path / "denoised" / "denoise_report.json").read_text()).done == [episode]
