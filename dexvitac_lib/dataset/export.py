@@ -7,7 +7,7 @@ Input: a *processed* folder, as :mod:`dexvitac_lib.pipeline` writes it::
     PROCESSED/denoised/<episode_id>/  denoised.npz (force (N,5,8,16) N, in anchor order)
     PROCESSED/retargeted/<episode_id>/retargeted.parquet (t_anchor_ns, hand_*, ee_*, arm_j*)
 
-Only the episodes in the session report's ``training_episodes`` (aligned *and* passing the
+Only the episodes in the alignment report's ``done`` (aligned *and* passing the
 quality gate) are exported. One dataset frame per tactile anchor (60 Hz).
 
 Output (the v3.0 layout; keys as LeRobot's ``datasets/utils.py`` and ``lerobot_dataset.py``
