@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Generic, Mapping, TypeVar
 
 from dexvitac_lib.errors import ConfigError
 
@@ -23,8 +23,13 @@ def one_line(reason: Any) -> str:
     return " ".join(str(reason).split())
 
 
+S = TypeVar("S", bound=Mapping[str, Any])
+"""A stage's summary type: a ``TypedDict`` of its stage module (``sync.AlignSummary``,
+``denoise.DenoiseSummary``, ``retarget.stage.RetargetSummary``, ``export.ExportSummary``)."""
+
+
 @dataclass
-class StageReport:
+class StageReport(Generic[S]):
     """The outcome of one stage over a session's episodes.
 
     stage: the stage's name ("align", "denoise", "retarget", "export").
@@ -32,14 +37,14 @@ class StageReport:
         export: written to the dataset), in order.
     failed: episode id -> one-line reason, for every episode the stage did not finish
         (disjoint from ``done``).
-    summary: stage-specific figures and settings (JSON values), documented by each stage.
+    summary: stage-specific figures and settings (JSON values), typed by each stage (``S``).
     details: per-episode records (the stage's own fields; not kept in markers).
     """
 
     stage: str
     done: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: S = field(default_factory=dict)  # type: ignore[assignment]  # {} is every total=False summary
     details: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:

@@ -59,7 +59,7 @@ import shutil
 from fractions import Fraction
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator, TypedDict
 
 import numpy as np
 import pandas as pd
@@ -631,7 +631,16 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     return info
 
 
-def export_report(dataset: str | Path) -> StageReport:
+class ExportSummary(TypedDict):
+    """The export stage's :class:`~dexvitac_lib.reports.StageReport` summary (from info.json)."""
+
+    total_episodes: int
+    total_frames: int
+    robot_type: str | None
+    codebase_version: str
+
+
+def export_report(dataset: str | Path) -> StageReport[ExportSummary]:
     """The export stage's :class:`~dexvitac_lib.reports.StageReport`, read from a complete
     export: ``done`` the exported episodes (in dataset order), ``failed`` the passing
     episodes left out with their reasons (``exclude`` and the session index's refusals),
@@ -639,7 +648,8 @@ def export_report(dataset: str | Path) -> StageReport:
     root = check_complete(dataset)
     info, prov = _read_json(root / INFO_PATH), _read_json(root / PROVENANCE_PATH)
     return StageReport("export", done=[e["episode_id"] for e in prov.get("episodes", [])], failed=prov.get("excluded", {}),
-                       summary={k: info.get(k) for k in ("total_episodes", "total_frames", "robot_type", "codebase_version")})
+                       summary=ExportSummary(total_episodes=info["total_episodes"], total_frames=info["total_frames"],
+                                             robot_type=info.get("robot_type"), codebase_version=info["codebase_version"]))
 
 
 def is_export(folder: Path) -> bool:

@@ -50,7 +50,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -459,8 +459,14 @@ def _job(args: tuple) -> dict[str, Any]:
         return {"episode_id": episode_id, "status": "error", "error": f"{exc.__class__.__name__}: {exc}"}
 
 
+class DenoiseSummary(TypedDict):
+    """The denoising stage's :class:`~dexvitac_lib.reports.StageReport` summary."""
+
+    variant: str  # "dynamic" / "static"
+
+
 def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: DenoiseConfig | None = None,
-                    variant: str = "dynamic", workers: int = 2, progress: bool = True) -> StageReport:
+                    variant: str = "dynamic", workers: int = 2, progress: bool = True) -> StageReport[DenoiseSummary]:
     """Denoise every ``aligned_root/<episode_id>/`` into ``out_root/<episode_id>/``.
 
     Returns the stage's :class:`~dexvitac_lib.reports.StageReport` (``details``: the
@@ -474,7 +480,7 @@ def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: Deno
     results = map_episodes(_job, jobs, workers, "denoise", progress)
     report = StageReport("denoise", done=[r["episode_id"] for r in results if r["status"] == "denoised"],
                          failed={r["episode_id"]: r["error"] for r in results if r["status"] == "error"},
-                         summary={"variant": variant}, details=results)
+                         summary=DenoiseSummary(variant=variant), details=results)
     out.mkdir(parents=True, exist_ok=True)
     (out / DENOISE_REPORT_FILE).write_text(report.to_json())
     return report

@@ -69,7 +69,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, TypedDict
 
 import numpy as np
 import pandas as pd
@@ -712,9 +712,18 @@ def pool_latencies(diags: list[dict[str, dict[str, Any]]], pairs: tuple[tuple[st
     return out
 
 
+class AlignSummary(TypedDict, total=False):
+    """The alignment stage's :class:`~dexvitac_lib.reports.StageReport` summary."""
+
+    method: str  # "paper" / "offset"
+    session_dir: str
+    pooled_latency_ns: dict[str, int] | None  # stream -> latency (ns) pooled over the session; None: not pooled
+    calibration: str  # the rig_calibration.json used, when one was
+
+
 def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "paper", workers: int = 2,
                   progress: bool = True, config: SyncConfig | None = None, quality_config=None,
-                  pool: bool = True, calibration: str | Path | None = None) -> StageReport:
+                  pool: bool = True, calibration: str | Path | None = None) -> StageReport[AlignSummary]:
     """Align every episode of a session in parallel; write ``out_dir/session_report.json``.
 
     Each episode goes to ``out_dir/<episode_id>/``. Returns (and writes) the stage's
@@ -757,8 +766,8 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     jobs = [(r.episode_id, str(sess.episode_dir(r)), str(out / r.episode_id), method, config, quality_config)
             for r in sess.episodes]
     results = map_episodes(_episode_job, jobs, workers, f"align ({method})", progress)
-    summary = {"method": method, "session_dir": str(session_dir), "pooled_latency_ns": pooled,
-               **({} if calibration is None else {"calibration": str(calibration)})}
+    summary: AlignSummary = {"method": method, "session_dir": str(session_dir), "pooled_latency_ns": pooled,
+                             **({} if calibration is None else {"calibration": str(calibration)})}
     report = StageReport(
         "align", done=[r["episode_id"] for r in results if r["status"] == "aligned" and r["passed"]],
         failed={**{k: f"refused by the session index: {v}" for k, v in sess.rejected.items()},
@@ -768,7 +777,7 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     return report
 
 
-def read_session_report(aligned_root: str | Path) -> StageReport:
+def read_session_report(aligned_root: str | Path) -> StageReport[AlignSummary]:
     """The alignment stage's report, ``aligned_root/session_report.json`` (``done``: the
     episodes that passed the quality gate; ``summary``: method, session_dir,
     pooled_latency_ns, calibration)."""

@@ -42,7 +42,7 @@ import json
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, TypedDict
 
 import numpy as np
 import pandas as pd
@@ -457,11 +457,20 @@ def _episode_job(args: tuple) -> dict[str, Any]:
         return {"episode_id": episode_id, "task": task, "status": "error", "reason": str(exc)}
 
 
+class RetargetSummary(TypedDict):
+    """The retargeting stage's :class:`~dexvitac_lib.reports.StageReport` summary."""
+
+    robot: str
+    session_dir: str
+    aligned_root: str
+    totals: dict[str, int]  # frames and every flag column, summed over the retargeted episodes
+
+
 def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = None, robot: str = "inspire_xarm6",
                      out_dir: str | Path | None = None, progress: bool = True, *,
                      calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibrations: dict[str, GloveCalibration] | None = None,
-                     config: RetargetConfig = RetargetConfig(), workers: int = 1) -> StageReport:
+                     config: RetargetConfig = RetargetConfig(), workers: int = 1) -> StageReport[RetargetSummary]:
     """Retarget every aligned episode of a session into ``out_dir/<episode_id>/``.
 
     Args:
@@ -512,15 +521,16 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
     report = StageReport(
         "retarget", done=[r["episode_id"] for r in done],
         failed={r["episode_id"]: r["reason"] for r in results if r["status"] == "error"},
-        summary={"robot": robot, "session_dir": str(session_dir), "aligned_root": str(root),
-                 "totals": {k: int(sum(r[k] for r in done)) for k in ("frames", *FLAG_COLUMNS)}}, details=results)
+        summary=RetargetSummary(robot=robot, session_dir=str(session_dir), aligned_root=str(root),
+                                totals={k: int(sum(r[k] for r in done)) for k in ("frames", *FLAG_COLUMNS)}),
+        details=results)
     out.mkdir(parents=True, exist_ok=True)
     (out / REPORT_FILE).write_text(report.to_json() + "\n")
     return report
 
 
 def retarget_aligned(aligned_root: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6", workers: int = 1,
-                     progress: bool = True, session_dir: str | Path | None = None, **kw: Any) -> StageReport:
+                     progress: bool = True, session_dir: str | Path | None = None, **kw: Any) -> StageReport[RetargetSummary]:
     """:func:`retarget_session` with the argument order of the other stages' ``*_aligned``
     entry points (the session found from the aligned root's report)."""
     return retarget_session(aligned_root, session_dir, robot, out_dir, progress, workers=workers, **kw)
