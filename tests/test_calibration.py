@@ -4,7 +4,6 @@ stay fast; the camera's figures are measured by the notebook 02b)."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,28 +12,13 @@ from dexvitac_lib.process import calibration, sync
 from dexvitac_lib.__main__ import main
 from dexvitac_lib.io.bag import read_episode
 from dexvitac_lib.sim.collect import task_list
-from dexvitac_lib.sim.rig import RigConfig, run_episode
-from dexvitac_lib.sim.sensors import DEFAULT_CLOCKS
+from dexvitac_lib.sim.rig import run_episode
 from dexvitac_lib.sim.tasks import RECORDABLE, TASKS
 from dexvitac_lib.io.truth import read_truth
 from dexvitac_lib.testing import synthetic
+from dexvitac_lib.testing.rigs import random_rig
 
 HALF_FRAME_MS = 1e3 / 120
-
-
-def random_rig(seed: int) -> RigConfig:
-    """A rig whose devices lag 0-120 ms each and drift up to +/-50 ppm. A device with
-    almost no latency cannot have ms of jitter either (messages never arrive before
-    they were sampled), so jitter and spread shrink with the latency."""
-    rng = np.random.default_rng(seed)
-    clocks = {}
-    for s, c in DEFAULT_CLOCKS.items():
-        lat = int(rng.uniform(0, 120e6))
-        jitter = min(c.jitter_ns, lat // 4)
-        spread = min(c.offset_spread_ns, max(0, lat - 2 * jitter) // 8)
-        clocks[s] = replace(c, offset_ns=lat, jitter_ns=jitter, offset_spread_ns=spread,
-                            drift_ppm=float(rng.uniform(-50, 50)))
-    return RigConfig(clocks=clocks)
 
 
 @pytest.fixture(scope="module")

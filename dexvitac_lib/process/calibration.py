@@ -7,7 +7,7 @@ instant, and subtracted at alignment (``align SESSION --calibration FILE``).
 
 Events (one per landing of the hand on the table, found from the tactile stream):
 
-* **tactile onset** - the total pad force rises by ``onset_n`` after a quiet spell. A
+* **tactile onset** - a pad's force rises by ``onset_n`` after a quiet spell and stays (:func:`landings`). A
   tactile frame is the mean of the board's 1 kHz samples since the previous frame, so
   the landing instant within a frame follows from the frame means around it and a model
   of the pads' loading (:func:`onset_fits`; for a tap, the tapping pad's own force),
@@ -69,14 +69,20 @@ class CalibrationConfig:
     """Event detection and estimation settings.
 
     Attributes:
-        onset_n: rise of the total pad force above its recent level that marks a
-            landing, N (a landing presses a few N; ghost touches stay below ~0.3 N).
-        quiet_s: before a landing the force must have stayed below its median +
+        onset_n: rise of a pad's force above its recent level that marks a landing, N
+            (a tap presses 1-4 N, a little finger's ~1 N; a pad's noise is ~0.03 N).
+        quiet_s: before a landing the pad's force must have stayed below its median +
             ``onset_n / 2`` (+ 3 noise sigmas) for this long, s.
+        hold_s: after the onset the pad must stay loaded by ``onset_n / 2`` for this
+            long, s: the routine rests each landing >= 0.1 s; a ghost touch (a spurious
+            blob of up to ~1.5 N) lasts ~50 ms.
         max_latency_ms: largest |latency difference| to tactile searched, ms (a rig's
             devices lag by 0-120 ms each, so +/-150 ms covers any pair).
-        fit_before_ms, fit_after_ms: the knee fit's window around the coarse knee, ms
-            (taps move for ~50 ms before landing and rest >= 100 ms after).
+        fit_before_ms, fit_after_ms: a tap's knee fit window around the coarse knee, ms
+            (a fingertip moves steadily for ~70-90 ms before it lands and rests >= 100 ms).
+        stop_fit_before_ms, stop_fit_after_ms: the same for a wrist stop (the hand comes
+            down steadily for ~200 ms and rests 300 ms): the longer the steady spells in
+            the window, the less the sensors' noise moves the knee.
         stop_travel_m: a landing whose wrist travelled more than this (m) in the 400 ms
             around it is a wrist stop (they come down ~4 cm), else a tap.
         min_events: fewest usable events per stream.
@@ -86,11 +92,14 @@ class CalibrationConfig:
         bootstrap: bootstrap resamples; ci: interval coverage; seed: bootstrap seed.
     """
 
-    onset_n: float = 1.0
+    onset_n: float = 0.5
     quiet_s: float = 0.2
+    hold_s: float = 0.08
     max_latency_ms: float = 150.0
-    fit_before_ms: float = 45.0
-    fit_after_ms: float = 60.0
+    fit_before_ms: float = 60.0
+    fit_after_ms: float = 90.0
+    stop_fit_before_ms: float = 120.0
+    stop_fit_after_ms: float = 200.0
     stop_travel_m: float = 0.015
     min_events: int = 3
     max_ci_ms: float = 20.0
@@ -99,29 +108,43 @@ class CalibrationConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.onset_n <= 0 or self.quiet_s <= 0 or self.max_latency_ms <= 0:
-            raise ConfigError("CalibrationConfig: onset_n, quiet_s and max_latency_ms must be positive")
-        if self.fit_before_ms <= 0 or self.fit_after_ms <= 0 or self.stop_travel_m <= 0:
+        if self.onset_n <= 0 or self.quiet_s <= 0 or self.hold_s <= 0 or self.max_latency_ms <= 0:
+            raise ConfigError("CalibrationConfig: onset_n, quiet_s, hold_s and max_latency_ms must be positive")
+        if min(self.fit_before_ms, self.fit_after_ms, self.stop_fit_before_ms, self.stop_fit_after_ms,
+               self.stop_travel_m) <= 0:
             raise ConfigError("CalibrationConfig: fit windows and stop_travel_m must be positive")
         if self.min_events < 2 or self.bootstrap < 100 or not 0.5 < self.ci < 1.0 or self.max_ci_ms <= 0:
             raise ConfigError("CalibrationConfig: need min_events >= 2, bootstrap >= 100, 0.5 < ci < 1, max_ci_ms > 0")
 
 
 # --------------------------------------------------------------------------- knees
-SETTLE_MS = (0.0, 1.0, 2.0, 3.0, 4.0)
-"""Settling times tried by :func:`fit_knee` (ms): a fingertip or hand stopped by the table
-comes to rest within a few ms (the pads compress by a fraction of a millimetre)."""
+SETTLE_MS = (0.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+"""Time constants tried by :func:`fit_knee` for the motion that is left after the stop
+(ms; 0: a steady remainder). A fingertip stopped by the table loses most of its speed
+within a millisecond (velocity 3 -> 0.4 rad/s in the simulated taps), then presses on
+slowly for tens of ms; a landing hand is decelerated by the pads and the arm's
+compliance over a few ms (its speed fades with a time constant of ~4-5 ms)."""
+DECEL_MS = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 12.0)
+"""Braking time constants tried for a landing hand (ms), shared by all wrist stops."""
+MAX_KEPT = 0.5
+"""Largest share of the speed a sudden stop keeps at once (the rest fades over D); a
+stop that keeps more is a smooth deceleration, fitted as one."""
 
 
 def fit_knee(t: np.ndarray, y: np.ndarray, lo: float, hi: float, step: float = 0.1,
-             settle_ms: Sequence[float] = (0.0,)) -> tuple[float, float]:
-    """When a steadily moving signal y(t) is stopped: a least-squares fit of
+             settle_ms: Sequence[float] = (0.0,), kinds: Sequence[str] = ("dead", "sudden", "smooth")
+             ) -> tuple[float, float]:
+    """When a steadily moving signal y(t) is stopped, by a least-squares fit of one of
 
-        y = a + b g(t - tau) + c max(t - tau, 0),  g(d) = d (d < 0), D (1 - e^{-d/D}) (d >= 0)
+        sudden:  y = a + b min(d, 0) + c h_D(max(d, 0)),  0 <= c / b <= MAX_KEPT
+        smooth:  y = a + b (min(d, 0) + h_D(max(d, 0))),  D > 0
+        h_D(x) = D (1 - e^{-x/D}) (D > 0), x (D = 0);  d = t - tau
 
-    (steady motion at rate b until tau, then settling exponentially over D; D = 0 is a
-    sharp two-slope knee), with tau on a grid of ``step`` over [lo, hi] and D over
-    ``settle_ms``. ``tau`` is the instant the motion was first checked (the contact).
+    (steady motion at rate b until tau; then either the rate drops at once to c, or to
+    0, and what is left fades over D - a fingertip hitting the table - or the whole
+    speed fades over D - a hand braked by the pads), with tau on a grid of ``step`` over
+    [lo, hi] and D over ``settle_ms`` (``kinds``: which models; "dead" is sudden with
+    c = 0). ``tau`` is the instant the motion was first checked (the contact).
 
     Returns:
         (tau, rms residual); (nan, inf) with fewer than 5 points.
@@ -131,19 +154,26 @@ def fit_knee(t: np.ndarray, y: np.ndarray, lo: float, hi: float, step: float = 0
     if t.size < 5 or hi <= lo:
         return float("nan"), float("inf")
     taus = np.arange(lo, hi + step / 2, step)
+    d = t[None, :] - taus[:, None]
+    pos = np.maximum(d, 0.0)
+    before = np.minimum(d, 0.0)
+    h = {D: (D * (1.0 - np.exp(-pos / D)) if D > 0 else pos) for D in settle_ms}
+    models = [("dead", [before])] if "dead" in kinds else []
+    models += [("sudden", [before, h[D]]) for D in settle_ms if "sudden" in kinds]
+    models += [("smooth", [before + h[D]]) for D in settle_ms if D > 0 and "smooth" in kinds]
     best = (np.inf, float("nan"))
-    for D in settle_ms:
-        d = t[None, :] - taus[:, None]
-        pos = np.maximum(d, 0.0)
-        g = np.minimum(d, 0.0) + (D * (1.0 - np.exp(-pos / D)) if D > 0 else 0.0)
-        X = np.stack([np.ones_like(d), g, pos], axis=-1)  # (K, n, 3)
-        XtX = np.einsum("kni,knj->kij", X, X) + 1e-9 * np.eye(3)
+    for kind, cols in models:
+        X = np.stack([np.ones_like(d)] + cols, axis=-1)  # (K, n, p)
+        XtX = np.einsum("kni,knj->kij", X, X) + 1e-9 * np.eye(X.shape[-1])
         beta = np.linalg.solve(XtX, np.einsum("kni,n->ki", X, y)[..., None])[..., 0]
         sse = ((np.einsum("kni,ki->kn", X, beta) - y[None]) ** 2).sum(axis=1)
+        if kind == "sudden":  # the remainder keeps b's sign and at most MAX_KEPT of it
+            kept = beta[:, 2] / np.where(beta[:, 1] == 0, np.inf, beta[:, 1])
+            sse = np.where((kept >= 0) & (kept <= MAX_KEPT), sse, np.inf)
         k = int(np.argmin(sse))
         if sse[k] < best[0]:
             best = (float(sse[k]), float(taus[k]))
-    return best[1], float(np.sqrt(best[0] / t.size))
+    return best[1], float(np.sqrt(best[0] / t.size)) if np.isfinite(best[0]) else float("inf")
 
 
 def _window(t: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -158,19 +188,21 @@ def _slopes(t: np.ndarray, y: np.ndarray, tau: float) -> tuple[float, float]:
     return float(beta[1]), float(beta[2])
 
 
-def stop_knee(t_ms: np.ndarray, pos: np.ndarray, around: float, cfg: CalibrationConfig, signed: bool = True
-              ) -> float | None:
+def stop_knee(t_ms: np.ndarray, pos: np.ndarray, around: float, cfg: CalibrationConfig, signed: bool = True,
+              window: tuple[float, float] | None = None, settle_ms: Sequence[float] = SETTLE_MS,
+              kinds: Sequence[str] = ("dead", "sudden", "smooth")) -> tuple[float, float] | None:
     """When a "moving steadily, then still" signal stops, near ``around`` (ms).
 
     Coarse: a window of [tau - fit_before, tau + fit_after] slides over +/- ``max_latency_ms``
     (2 ms steps); the stop is where the two-slope fit inside it moves most before and
     least after (score = slope before - 3 |slope after|; ``signed``: only motion in the
-    positive direction counts). Then :func:`fit_knee` refines it to 0.1 ms.
+    positive direction counts; ``window``: (before, after) ms, default the taps'). Then
+    :func:`fit_knee` (with ``settle_ms`` and ``kinds``) refines it to 0.1 ms.
 
-    Returns: the knee (ms), or None when nothing moved clearly (score below 4 noise
-    slopes) or too few samples.
+    Returns: (the knee ms, the fit's residual sum of squares), or None when nothing
+    moved clearly (score below 4 noise slopes) or too few samples.
     """
-    lo_w, hi_w = cfg.fit_before_ms, cfg.fit_after_ms
+    lo_w, hi_w = window or (cfg.fit_before_ms, cfg.fit_after_ms)
     best, best_tau = -np.inf, None
     for tau in np.arange(around - cfg.max_latency_ms, around + cfg.max_latency_ms, 2.0):
         w = _window(t_ms, tau - lo_w, tau + hi_w)
@@ -183,25 +215,51 @@ def stop_knee(t_ms: np.ndarray, pos: np.ndarray, around: float, cfg: Calibration
     if best_tau is None:
         return None
     w = _window(t_ms, best_tau - lo_w, best_tau + hi_w)
-    tau, rms = fit_knee(t_ms[w], pos[w], best_tau - 12.0, best_tau + 3.0, settle_ms=SETTLE_MS)
+    tau, rms = fit_knee(t_ms[w], pos[w], best_tau - 12.0, best_tau + 12.0, settle_ms=settle_ms, kinds=kinds)
     dt = float(np.median(np.diff(t_ms[w])))
     # a clear stop: the motion before it beats the fit's noise by far
     b1, _ = _slopes(t_ms[w], pos[w], tau)
     if not np.isfinite(tau) or abs(b1) * dt < 4 * rms / np.sqrt(w.size):
         return None
-    return tau
+    return tau, rms ** 2 * w.size
 
 
-ONSET_RAMPS_MS = np.array([0.0, 2.0, 4.0, 6.0, 8.0])
-"""Durations tried for the pads' first load as the landing is stopped (ms)."""
-ONSET_TAUS_MS = np.arange(2.0, 31.0, 2.0)
+ONSET_RAMPS_MS = np.array([0.0, 1.0, 2.0])
+"""Durations tried for the pads' first load as the landing is stopped (ms): a pad takes
+its load over its loaded compression (a few tenths of a mm) at the landing speed (the
+routine lands at 0.15-0.35 m/s), so within ~2 ms. Longer ramps would be free to trade
+the landing's instant for its shape, which 60 Hz frame means cannot tell apart."""
+ONSET_TAUS_MS = np.arange(1.0, 31.0, 1.0)
 """Time constants tried for the pads' settling after a landing (ms)."""
 ONSET_SHAPES = [(r, t) for r in ONSET_RAMPS_MS for t in ONSET_TAUS_MS]
 """Every (ramp, time constant) shape, in the order of :func:`onset_fits`' results."""
 
 
+def _signed_fit(X: np.ndarray, y: np.ndarray, settling_sign: int) -> np.ndarray:
+    """Residual sum of squares of y ~ X beta (X (..., F, 3): baseline, first load S,
+    settling F) under the physical signs: the pads are pressed, so S >= 0, and F has
+    ``settling_sign`` (+1: a press that builds up, a tap; -1: an impact that relaxes, a
+    landing hand). Without them a negative first load and a large settling mimic a step
+    at another instant: a fit that cannot happen. Solved by trying every active set
+    (S, F free or held at 0) and keeping the best feasible one. Returns (...,) SSE."""
+    best = np.full(X.shape[:-2], np.inf)
+    for cols in ((0, 1, 2), (0, 2), (0, 1), (0,)):
+        Xs = X[..., list(cols)]
+        XtX = np.einsum("...fi,...fj->...ij", Xs, Xs) + 1e-9 * np.eye(len(cols))
+        beta = np.linalg.solve(XtX, np.einsum("...fi,f->...i", Xs, y)[..., None])[..., 0]
+        sse = ((np.einsum("...fi,...i->...f", Xs, beta) - y) ** 2).sum(axis=-1)
+        ok = np.ones(sse.shape, bool)
+        for j, c in enumerate(cols):
+            if c == 1:
+                ok &= beta[..., j] >= 0
+            elif c == 2:
+                ok &= settling_sign * beta[..., j] >= 0
+        best = np.where(ok & (sse < best), sse, best)
+    return best
+
+
 def onset_fits(t_end_ms: np.ndarray, n_samples: np.ndarray, mean: np.ndarray, k: int, step_ms: float = 1.0,
-               after: int = 5) -> tuple[np.ndarray, np.ndarray] | None:
+               after: int = 5, settling_sign: int = 1) -> tuple[np.ndarray, np.ndarray] | None:
     """Sub-frame landing instants from 60 Hz frame means around the first loaded frame
     ``k``, one per loading time constant of ``ONSET_TAUS_MS``.
 
@@ -238,10 +296,7 @@ def onset_fits(t_end_ms: np.ndarray, n_samples: np.ndarray, mean: np.ndarray, k:
     shape = (ONSET_RAMPS_MS.size, t0s.size, ONSET_TAUS_MS.size, n_fr)
     X = np.stack([np.ones(shape), np.broadcast_to(ramp_f[:, :, None, :], shape),
                   np.broadcast_to(rise_f[None], shape)], axis=-1)  # (KR, K0, KT, F, 3)
-    y = mean[lo:hi]
-    XtX = np.einsum("rctfi,rctfj->rctij", X, X) + 1e-9 * np.eye(3)
-    beta = np.linalg.solve(XtX, np.einsum("rctfi,f->rcti", X, y)[..., None])[..., 0]
-    sse = ((np.einsum("rctfi,rcti->rctf", X, beta) - y) ** 2).sum(axis=-1)  # (KR, K0, KT)
+    sse = _signed_fit(X, mean[lo:hi], settling_sign)  # (KR, K0, KT)
     best = np.argmin(sse, axis=1)  # (KR, KT)
     t0 = t0s[best]
     sse_best = np.take_along_axis(sse, best[:, None, :], axis=1)[:, 0, :]
@@ -304,6 +359,46 @@ def drift_ppm(episode: Episode) -> dict[str, tuple[float, float]]:
     return out
 
 
+def landings(per_pad: np.ndarray, quiet_n: int, hold_n: int, onset_n: float, merge_n: int = 3
+             ) -> list[tuple[int, np.ndarray]]:
+    """The landings in a tactile recording: per pad, a rise by ``onset_n`` above the level
+    of a quiet spell of ``quiet_n`` frames that stays above half of it for the next
+    ``hold_n`` frames (a tap or a landing hand rests; a ghost touch - a spurious blob of
+    up to ~1.5 N, ~50 ms - mostly does not), taken back to the first frame above that
+    level's noise. Onsets of several pads within ``merge_n`` frames are one landing.
+
+    Args:
+        per_pad: (M, P) force per pad per frame, N, in time order.
+    Returns:
+        [(first loaded frame, (n,) indices of the pads that landed)], in time order.
+    """
+    found = []
+    M = per_pad.shape[0]
+    for p in range(per_pad.shape[1]):
+        x = per_pad[:, p]
+        k = quiet_n
+        while k < M - hold_n:
+            prev = x[k - quiet_n:k]
+            base = float(np.median(prev))
+            noise = 1.4826 * float(np.median(np.abs(prev - base))) + 1e-3
+            if (x[k] - base > onset_n and prev.max() - base < 0.5 * onset_n + 3 * noise
+                    and x[k + 1:k + 1 + hold_n].min() - base > 0.5 * onset_n):
+                first = k
+                while first > k - 3 and x[first - 1] - base > 4 * noise:
+                    first -= 1
+                found.append((first, p))
+                k += quiet_n  # one landing, one onset; the pad's baseline may come back shifted
+            k += 1
+    found.sort()
+    out: list[tuple[int, list[int]]] = []
+    for first, p in found:
+        if out and first - out[-1][0] <= merge_n:
+            out[-1][1].append(p)
+        else:
+            out.append((first, [p]))
+    return [(k, np.array(sorted(set(ps)))) for k, ps in out]
+
+
 def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tuple[list[Event], dict[str, Any]]:
     """Every landing in a calibration recording, with each stream's knee time.
 
@@ -323,27 +418,13 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
     t_tac = ms[REFERENCE][order]
     force = np.asarray(tac.fields["force"], np.float64)[order]
     per_finger = force.reshape(force.shape[0], force.shape[1], -1).sum(axis=2)  # (M, 5) N
-    total = per_finger.sum(axis=1)
     n_samp = (np.asarray(tac.fields["n_samples"], np.float64)[order] if "n_samples" in tac.fields
-              else np.full(total.size, 1e3 / STREAMS[REFERENCE].rate_hz))
-    seq = np.asarray(tac.fields["seq"], np.int64)[order] if "seq" in tac.fields else np.arange(total.size)
+              else np.full(per_finger.shape[0], 1e3 / STREAMS[REFERENCE].rate_hz))
+    seq = np.asarray(tac.fields["seq"], np.int64)[order] if "seq" in tac.fields else np.arange(per_finger.shape[0])
 
-    # onsets: above the level of the last quiet spell by onset_n, after quiet_s of quiet;
-    # then back to the first frame above that level's noise (the landing's first frame)
     quiet_n = max(1, int(round(cfg.quiet_s * STREAMS[REFERENCE].rate_hz)))
-    onsets = []
-    k = quiet_n
-    while k < total.size:
-        prev = total[k - quiet_n:k]
-        base = float(np.median(prev))
-        noise = 1.4826 * float(np.median(np.abs(prev - base))) + 1e-3
-        if total[k] - base > cfg.onset_n and prev.max() - base < 0.5 * cfg.onset_n + 3 * noise:
-            first = k
-            while first > k - 3 and total[first - 1] - base > 4 * noise:
-                first -= 1
-            onsets.append(first)
-            k += quiet_n  # one landing, one onset; the pads' baseline may come back shifted
-        k += 1
+    hold_n = max(1, int(round(cfg.hold_s * STREAMS[REFERENCE].rate_hz)))
+    onsets = landings(per_finger, quiet_n, hold_n, cfg.onset_n)
     reasons: list[str] = []
     events: list[Event] = []
     onset_by_event: list[tuple[np.ndarray, np.ndarray]] = []
@@ -354,7 +435,10 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
     if cam is not None and "camera" in ms and "jpeg" in cam.fields and len(cam) > 10:
         co = np.argsort(ms["camera"], kind="stable")
         motion = image_motion(np.asarray(cam.fields["jpeg"], object)[co])
-        cam_motion = (ms["camera"][co], np.cumsum(motion))  # accumulated image motion: position-like
+        # accumulated image motion: position-like, once the flow magnitude's noise floor
+        # (what a still image shows: its 10th percentile, the routine rests the hand
+        # most of the time) is taken off
+        cam_motion = (ms["camera"][co], np.cumsum(motion - np.percentile(motion, 10)))
     if pose is not None and "pose" in ms:
         po = np.argsort(ms["pose"], kind="stable")
         t_pose = ms["pose"][po]
@@ -364,14 +448,17 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
         t_glove = ms["glove"][go]
         ergo = np.asarray(glove.fields["ergonomics"], np.float64)[go]
 
-    for k in onsets:
+    stop_window = (cfg.stop_fit_before_ms, cfg.stop_fit_after_ms)
+    stop_signals: list[tuple[int, float, np.ndarray]] = []  # (event, around, pose along its motion)
+    for k, pads in onsets:
         around = float(t_tac[k])
-        if k < 3 or k + 4 > total.size or np.any(np.diff(seq[k - 3:k + 4]) != 1):
+        if k < 3 or k + 4 > per_finger.shape[0] or np.any(np.diff(seq[k - 3:k + 4]) != 1):
             reasons.append(f"landing at {around / 1e3:.2f} s: a tactile frame is lost next to it")
             continue
-        if k < 3 or k + 6 > total.size:
+        if k + 6 > per_finger.shape[0]:
             continue
-        finger = FINGERS[int(np.argmax(per_finger[k:k + 3].mean(axis=0) - per_finger[k - 3:k].mean(axis=0)))]
+        rise = per_finger[k:k + 3].mean(axis=0) - per_finger[k - 3:k].mean(axis=0)
+        finger = FINGERS[int(pads[np.argmax(rise[pads])])]
         kind = "tap"
         knees: dict[str, float] = {}
         if pose is not None and "pose" in ms:
@@ -381,36 +468,64 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
                 travel = np.linalg.norm(np.median(p_pos[w[:q]], axis=0) - np.median(p_pos[w[-q:]], axis=0))
                 kind = "stop" if travel > cfg.stop_travel_m else "tap"
         if kind == "tap" and glove is not None and "glove" in ms:
-            tau = stop_knee(t_glove, ergo[:, _KNUCKLE[finger]], around, cfg)  # deg, rises as the finger goes down
-            if tau is not None:
-                knees["glove"] = tau
-        if kind == "stop":
+            # deg, rises as the finger goes down; the table stops the fingertip at once
+            fit = stop_knee(t_glove, ergo[:, _KNUCKLE[finger]], around, cfg, kinds=("dead", "sudden"))
+            if fit is not None:
+                knees["glove"] = fit[0]
+        if kind == "stop":  # knees after the loop, once the hand's deceleration is known
             w = _window(t_pose, around - cfg.max_latency_ms - 100, around + cfg.max_latency_ms)
             axis = np.linalg.svd(p_pos[w] - p_pos[w].mean(axis=0), full_matrices=False)[2][0]
-            tau = stop_knee(t_pose, p_pos @ axis, around, cfg, signed=False)
-            if tau is not None:
-                knees["pose"] = tau
-            if cam_motion is not None:
-                tau = stop_knee(cam_motion[0], cam_motion[1], around, cfg)
-                if tau is not None:
-                    knees["camera"] = tau
-        # a tap loads one pad: its own force is the cleaner onset signal (a fifth of the noise)
-        signal = per_finger[:, FINGERS.index(finger)] if kind == "tap" else total
-        fits = onset_fits(t_tac, n_samp, signal, k)
+            along = p_pos @ axis
+        # only the pads that land carry the onset: their own force is the cleaner signal
+        # (every other pad adds only its noise and its ghosts; a tap loads one pad, the
+        # pitched hand's stop one or two)
+        landed = [FINGERS.index(finger)] if kind == "tap" else pads
+        signal = per_finger[:, landed].sum(axis=1)
+        # a tap's press builds up after the landing; a landing hand's impact relaxes
+        fits = onset_fits(t_tac, n_samp, signal, k, settling_sign=1 if kind == "tap" else -1)
         if fits is None:
             continue
+        if kind == "stop":
+            stop_signals.append((len(events), around, along))
         events.append(Event(kind, finger, knees))
         onset_by_event.append(fits)
-    # the pads' loading shape is shared by all landings of a kind: pick it by the summed residual
+    # A landing hand is braked over a few ms (pads, arm compliance); at 60 Hz the camera
+    # cannot tell a later knee from a quicker braking, so the braking time constant is
+    # shared by all stops and both streams (the camera rides on the hand the T265 is
+    # on) and taken from the 200 Hz pose by the summed residual.
+    decel = None
+    if stop_signals:
+        pose_fits = {D: [stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window, settle_ms=(D,),
+                                   kinds=("smooth",)) for _, around, y in stop_signals] for D in DECEL_MS}
+        ok = [i for i in range(len(stop_signals)) if all(pose_fits[D][i] is not None for D in DECEL_MS)]
+        if ok:
+            decel = min(DECEL_MS, key=lambda D: sum(pose_fits[D][i][1] for i in ok))
+            for i in ok:
+                events[stop_signals[i][0]].knees_ms["pose"] = pose_fits[decel][i][0]
+            if cam_motion is not None:
+                for j, around, _ in stop_signals:
+                    fit = stop_knee(cam_motion[0], cam_motion[1], around, cfg, window=stop_window, settle_ms=(decel,),
+                                    kinds=("smooth",))
+                    if fit is not None:
+                        events[j].knees_ms["camera"] = fit[0]
+    # The pads' loading shape is shared by all landings of a kind: picked by the summed
+    # residual. A frame mean cannot tell a landing's instant from its shape within the
+    # frame; for a tap (the press builds up) the signs settle it, for a wrist stop the
+    # kinematics do: the impact relaxes as the hand is braked, so its time constant is
+    # the braking one the pose showed (the braking force is the hand's deceleration).
     shapes = {}
     for kind in ("tap", "stop"):
         idx = [i for i, e in enumerate(events) if e.kind == kind]
         if idx:
-            j = int(np.argmin(sum(onset_by_event[i][1] for i in idx)))
+            sse = sum(onset_by_event[i][1] for i in idx)
+            if kind == "stop" and decel is not None:
+                sse = np.where([t == decel for _, t in ONSET_SHAPES], sse, np.inf)
+            j = int(np.argmin(sse))
             shapes[kind] = {"ramp_ms": float(ONSET_SHAPES[j][0]), "tau_ms": float(ONSET_SHAPES[j][1])}
             for i in idx:
                 events[i].knees_ms[REFERENCE] = float(onset_by_event[i][0][j])
-    return events, {"onsets": len(onsets), "reasons": reasons, "onset_shapes": shapes, "t0_ns": t0}
+    return events, {"onsets": len(onsets), "reasons": reasons, "onset_shapes": shapes, "stop_decel_ms": decel,
+                    "t0_ns": t0}
 
 
 # --------------------------------------------------------------------------- estimate
@@ -446,8 +561,8 @@ def estimate(episodes: Sequence[Episode], config: CalibrationConfig | None = Non
             drift.setdefault(s, []).append(v)
     where = ", ".join(str(ep.path) for ep in episodes)
     if not events:
-        raise CalibrationError(f"{where}: no landings found (the total pad force never rose by "
-                               f"{cfg.onset_n} N after a quiet spell): not a calibration routine")
+        raise CalibrationError(f"{where}: no landings found (no pad's force rose by "
+                               f"{cfg.onset_n} N after a quiet spell and stayed): not a calibration routine")
     streams: dict[str, Any] = {}
     latency_ns = {REFERENCE: 0}
     problems = []

@@ -4,7 +4,7 @@ Not one of the paper's tasks and not training data: a short prompted routine the
 operator performs once per rig and session so that every stream sees sharp events at
 known common instants (:mod:`dexvitac_lib.process.calibration` estimates the latencies from it):
 
-The routine repeats a cycle (``cycles`` times, ~4.8 s each):
+The routine repeats a cycle (``cycles`` times, ~6 s each):
 
 1. **Wrist stops** (``stops_per_cycle``) - the flat hand moves down onto the mat at a
    steady speed and is stopped by it: a force onset on the pads, the T265's position
@@ -64,12 +64,17 @@ class Calibration(Task):
             one tap of each long finger (index, middle, ring, little). A recording cut
             before the first tap (``run_episode(duration_s=...)``) has no taps.
         stops_per_cycle: wrist stops per cycle.
+
+    The defaults (4 cycles of 3 stops and 4 taps: 12 wrist stops and 16 taps, ~25 s) are
+    set by the estimator's per-landing uncertainty: a landing's instant from 60 Hz
+    tactile frame means and a knee from the glove's noise are uncertain by ~3-4 ms each,
+    so a median over 12-16 landings is good to ~1 ms.
     """
 
     name = "calibration"
-    default_duration_s = 15.0
+    default_duration_s = 25.0
 
-    def __init__(self, rng: np.random.Generator, *, cycles: int = 3, stops_per_cycle: int = 2, **kw: Any):
+    def __init__(self, rng: np.random.Generator, *, cycles: int = 4, stops_per_cycle: int = 3, **kw: Any):
         super().__init__(rng, **kw)
         if not (1 <= cycles <= 10 and 0 <= stops_per_cycle <= 5):
             raise ConfigError(f"calibration: cycles must be 1-10 and stops_per_cycle 0-5, got {cycles}, {stops_per_cycle}")

@@ -1,0 +1,63 @@
+"""Rig latency calibration over several random rigs (issue #16): per rig and stream the
+estimated latency's error against the simulated truth, and the held-out episode's
+alignment error (mean / p95 / max |error| ms) with the calibration.
+
+Run ``nice -n 10 python -m pytest tests/benchmarks/test_bench_calibration.py -m benchmarks -s``
+(``DEXVITAC_CAL_RIGS=11:16`` picks the rig seeds, ``DEXVITAC_CAL_CAMERA=32`` the camera
+size in px, 0 for none). Each rig records the whole calibration routine (~18 simulated
+s) and a 2.5 s pipetting episode; about 1-2 min of one core per rig with the camera.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+HALF_FRAME_MS = 1e3 / 120
+
+
+@pytest.mark.benchmarks
+def test_latency_error_over_random_rigs():
+    from dexvitac_lib.process import calibration, sync
+    from dexvitac_lib.io.bag import read_episode
+    from dexvitac_lib.io.truth import read_truth
+    from dexvitac_lib.sim.rig import run_episode
+    from dexvitac_lib.testing.rigs import random_rig
+
+    a, b = (int(x) for x in os.environ.get("DEXVITAC_CAL_RIGS", "11:16").split(":"))
+    size = int(os.environ.get("DEXVITAC_CAL_CAMERA", "32"))
+    streams = ("glove", "pose") + (("camera",) if size else ())
+    errors = {s: [] for s in streams}
+    held = {s: [] for s in streams}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in range(a, b):
+            root = Path(tmp) / f"rig{seed}"
+            cfg = random_rig(seed)
+            kw = dict(camera=bool(size), camera_size=(size, size), config=cfg)
+            run_episode("calibration", seed, root / "cal", **kw)
+            run_episode("pipetting", seed, root / "held_out", duration_s=2.5, **kw)
+            doc = calibration.calibrate(root / "cal")
+            truth = calibration.true_latencies(root / "cal")
+            ep, tr = read_episode(root / "held_out"), read_truth(root / "held_out")
+            res = sync.align(ep, "offset", sync.SyncConfig(latency_ns=dict(doc["latency_ns"])), tr)
+            line = [f"rig {seed}:"]
+            for s in streams:
+                st = doc["streams"][s]
+                err = st["latency_ms"] - truth[s] / 1e6
+                e = res.report["streams"][s]["abs_error_ms"]
+                errors[s].append(err)
+                held[s].append(e)
+                line.append(f"{s} true {truth[s] / 1e6:6.1f} ms error {err:+5.2f} ms (n {st['n_events']:2d}), "
+                            f"held-out mean/p95/max {e['mean']:.1f}/{e['p95']:.1f}/{e['max']:.1f} ms;")
+            print(" ".join(line), flush=True)
+    print("\nper stream over rigs: |estimate error| ms and held-out p95 ms")
+    for s in streams:
+        err = np.abs(errors[s])
+        p95 = [h["p95"] for h in held[s]]
+        print(f"  {s:7s} |error| median {np.median(err):.2f} max {err.max():.2f} "
+              f"(within 2 ms on {int((err <= 2.0).sum())} of {err.size} rigs); held-out p95 max {max(p95):.1f} ms "
+              f"(<= {HALF_FRAME_MS:.1f} ms on {sum(p <= HALF_FRAME_MS for p in p95)} of {len(p95)} rigs)")
+    assert all(len(v) == b - a for v in errors.values())
