@@ -28,7 +28,7 @@ def rigs(tmp_path_factory):
     for seed in (11, 12):
         root = tmp_path_factory.mktemp(f"rig{seed}")
         cfg = random_rig(seed)
-        run_episode("calibration", seed, root / "cal", camera=False, config=cfg)  # 6 wrist stops, 12 taps
+        run_episode("calibration", seed, root / "cal", camera=False, config=cfg)  # 12 wrist stops, 16 taps
         run_episode("pipetting", seed, root / "held_out", camera=False, duration_s=3.0, config=cfg)
         out.append((root, cfg))
     return out
@@ -46,6 +46,46 @@ def test_fit_knee_finds_a_stop_between_samples():
     assert abs(tau - 42.3) < 1.0
 
 
+def _frame_means(t0: float, phase: float, profile, base: float = 8.0, noise: float = 0.03, seed: int = 0):
+    """60 Hz tactile frame means (16/17 samples of 1 ms) of a landing at ``t0`` ms whose
+    force after landing is ``profile(tau)`` (N), the frames' grid shifted by ``phase`` ms."""
+    n = np.tile([17, 17, 16], 6)[:16].astype(float)
+    t_end = 200.0 + phase + np.cumsum(n)
+    rng = np.random.default_rng(seed)
+    mean = np.array([np.mean([base + (profile(s - t0) if s > t0 else 0.0) for s in te - np.arange(int(k))])
+                     for te, k in zip(t_end, n)]) + rng.normal(0, noise, n.size)
+    return t_end, n, mean
+
+
+def test_tap_onset_is_found_within_the_frame_from_its_shape():
+    """A tap's force steps up as the fingertip lands, then builds up as the finger presses
+    on: over landings at random instants within their frames, the shared-shape fit finds
+    each instant to ~1 ms, though a frame spans 16.7 ms."""
+    profile = lambda tau: 2.0 + 1.3 * (1.0 - np.exp(-tau / 11.0))  # noqa: E731 (N; a tap in the simulated rig)
+    rng = np.random.default_rng(3)
+    fits, truth = [], []
+    for i in range(8):
+        t0 = 300.0 + rng.uniform(0, 16.7)
+        t_end, n, mean = _frame_means(t0, rng.uniform(0, 16.7), profile, seed=i)
+        k = int(np.searchsorted(t_end, t0))  # the first loaded frame
+        fits.append(calibration.onset_fits(t_end, n, mean, k, settling_sign=1))
+        truth.append(t0)
+    j = int(np.argmin(sum(f[1] for f in fits)))  # the shape shared by all taps
+    errors = np.array([f[0][j] - t for f, t in zip(fits, truth)])
+    assert np.abs(errors).max() <= 1.5 and abs(np.median(errors)) <= 1.0, errors
+
+
+def test_landings_skip_ghost_touches():
+    """A landing rests on its pad; a ghost touch (a short spurious blob) does not count,
+    nor does it hide a landing that follows it."""
+    per_pad = np.full((200, 5), 7.5) + np.random.default_rng(0).normal(0, 0.02, (200, 5))
+    per_pad[50:53, 3] += 0.8  # a ghost: 50 ms on the ring pad
+    per_pad[60:75, 1] += 2.5  # the index lands 0.17 s later and rests 0.25 s
+    per_pad[150:170, 2] += 1.0  # a light middle-finger tap
+    found = calibration.landings(per_pad, quiet_n=12, hold_n=5, onset_n=0.5)
+    assert [(k, list(p)) for k, p in found] == [(60, [1]), (150, [2])]
+
+
 def _errors_ms(rigs) -> list[tuple[str, str, float, dict]]:
     out = []
     for root, _ in rigs:
@@ -57,7 +97,6 @@ def _errors_ms(rigs) -> list[tuple[str, str, float, dict]]:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="after the simulated world changed for #11 (human-hand solver iterations 50 -> 30, felt forces from tactile.hand_touch), the glove latency estimate on random rig 120 is off by 6.7 ms and its held-out glove p95 is 11 ms; open in #16")
 def test_latencies_near_truth_on_random_rigs(rigs):
     """What the estimator reaches: within 5 ms of the true latency (0-120 ms, drifting
     clocks), inside its interval's reach, with the drift of every device clock."""
@@ -95,7 +134,6 @@ def test_recording_without_taps_is_refused(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="after the simulated world changed for #11 (human-hand solver iterations 50 -> 30, felt forces from tactile.hand_touch), the glove latency estimate on random rig 120 is off by 6.7 ms and its held-out glove p95 is 11 ms; open in #16")
 def test_held_out_episode_aligns_within_half_a_frame(rigs, tmp_path):
     for root, _ in rigs:
         cal_file = tmp_path / f"{root.name}.json"

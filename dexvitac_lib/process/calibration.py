@@ -490,9 +490,9 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
         events.append(Event(kind, finger, knees))
         onset_by_event.append(fits)
     # A landing hand is braked over a few ms (pads, arm compliance); at 60 Hz the camera
-    # cannot tell a later knee from a quicker braking, so the braking time constant is
-    # shared by all stops and both streams (the camera rides on the hand the T265 is
-    # on) and taken from the 200 Hz pose by the summed residual.
+    # cannot tell a later knee from a quicker braking, so the camera's knees use the
+    # braking time constant of the hand it rides on, shared by all stops and taken from
+    # the 200 Hz pose by the summed residual of the braking model.
     decel = None
     if stop_signals:
         pose_fits = {D: [stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window, settle_ms=(D,),
@@ -500,8 +500,10 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
         ok = [i for i in range(len(stop_signals)) if all(pose_fits[D][i] is not None for D in DECEL_MS)]
         if ok:
             decel = min(DECEL_MS, key=lambda D: sum(pose_fits[D][i][1] for i in ok))
-            for i in ok:
-                events[stop_signals[i][0]].knees_ms["pose"] = pose_fits[decel][i][0]
+            for j, around, y in stop_signals:  # the pose itself is sampled finely enough for any model
+                fit = stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window)
+                if fit is not None:
+                    events[j].knees_ms["pose"] = fit[0]
             if cam_motion is not None:
                 for j, around, _ in stop_signals:
                     fit = stop_knee(cam_motion[0], cam_motion[1], around, cfg, window=stop_window, settle_ms=(decel,),
