@@ -124,8 +124,13 @@ SETTLE_MS = (0.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 within a millisecond (velocity 3 -> 0.4 rad/s in the simulated taps), then presses on
 slowly for tens of ms; a landing hand is decelerated by the pads and the arm's
 compliance over a few ms (its speed fades with a time constant of ~4-5 ms)."""
-DECEL_MS = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 12.0)
-"""Braking time constants tried for a landing hand (ms), shared by all wrist stops."""
+BRAKING_MS = 5.0
+"""Time constant with which a landing hand is braked (ms), a property of the pads, the
+hand and the arm's compliance, not of the rig's clocks, so measured once on the bench:
+on the simulated rig the 1 kHz pad force after a wrist stop's impact peak and the hand's
+speed both relax by ~0.65 per 2 ms (4.5-5 ms). Neither the 60 Hz tactile frame means nor
+the camera's frames nor the T265's noisy positions can tell it from a shift of the
+landing's instant (their summed residuals are flat over 1-6 ms), so it is not fitted."""
 MAX_KEPT = 0.5
 """Largest share of the speed a sudden stop keeps at once (the rest fades over D); a
 stop that keeps more is a smooth deceleration, fitted as one."""
@@ -472,7 +477,7 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
             fit = stop_knee(t_glove, ergo[:, _KNUCKLE[finger]], around, cfg, kinds=("dead", "sudden"))
             if fit is not None:
                 knees["glove"] = fit[0]
-        if kind == "stop":  # knees after the loop, once the hand's deceleration is known
+        if kind == "stop":  # its knees after the loop
             w = _window(t_pose, around - cfg.max_latency_ms - 100, around + cfg.max_latency_ms)
             axis = np.linalg.svd(p_pos[w] - p_pos[w].mean(axis=0), full_matrices=False)[2][0]
             along = p_pos @ axis
@@ -489,45 +494,35 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
             stop_signals.append((len(events), around, along))
         events.append(Event(kind, finger, knees))
         onset_by_event.append(fits)
-    # A landing hand is braked over a few ms (pads, arm compliance); at 60 Hz the camera
-    # cannot tell a later knee from a quicker braking, so the camera's knees use the
-    # braking time constant of the hand it rides on, shared by all stops and taken from
-    # the 200 Hz pose by the summed residual of the braking model.
-    decel = None
-    if stop_signals:
-        pose_fits = {D: [stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window, settle_ms=(D,),
-                                   kinds=("smooth",)) for _, around, y in stop_signals] for D in DECEL_MS}
-        ok = [i for i in range(len(stop_signals)) if all(pose_fits[D][i] is not None for D in DECEL_MS)]
-        if ok:
-            decel = min(DECEL_MS, key=lambda D: sum(pose_fits[D][i][1] for i in ok))
-            for j, around, y in stop_signals:  # the pose itself is sampled finely enough for any model
-                fit = stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window)
-                if fit is not None:
-                    events[j].knees_ms["pose"] = fit[0]
-            if cam_motion is not None:
-                for j, around, _ in stop_signals:
-                    fit = stop_knee(cam_motion[0], cam_motion[1], around, cfg, window=stop_window, settle_ms=(decel,),
-                                    kinds=("smooth",))
-                    if fit is not None:
-                        events[j].knees_ms["camera"] = fit[0]
+    # The knees of the wrist stops: the pose (200 Hz) with any stop model; the camera's
+    # 60 Hz frames cannot tell a later knee from a quicker braking, so its knees use the
+    # hand's braking time constant (BRAKING_MS).
+    for j, around, y in stop_signals:
+        fit = stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window)
+        if fit is not None:
+            events[j].knees_ms["pose"] = fit[0]
+        if cam_motion is not None:
+            fit = stop_knee(cam_motion[0], cam_motion[1], around, cfg, window=stop_window, settle_ms=(BRAKING_MS,),
+                            kinds=("smooth",))
+            if fit is not None:
+                events[j].knees_ms["camera"] = fit[0]
     # The pads' loading shape is shared by all landings of a kind: picked by the summed
     # residual. A frame mean cannot tell a landing's instant from its shape within the
     # frame; for a tap (the press builds up) the signs settle it, for a wrist stop the
-    # kinematics do: the impact relaxes as the hand is braked, so its time constant is
-    # the braking one the pose showed (the braking force is the hand's deceleration).
+    # braking does: the impact relaxes as the hand is braked (the braking force is the
+    # hand's deceleration), so its time constant is BRAKING_MS.
     shapes = {}
     for kind in ("tap", "stop"):
         idx = [i for i, e in enumerate(events) if e.kind == kind]
         if idx:
             sse = sum(onset_by_event[i][1] for i in idx)
-            if kind == "stop" and decel is not None:
-                sse = np.where([t == decel for _, t in ONSET_SHAPES], sse, np.inf)
+            if kind == "stop":
+                sse = np.where([t == BRAKING_MS for _, t in ONSET_SHAPES], sse, np.inf)
             j = int(np.argmin(sse))
             shapes[kind] = {"ramp_ms": float(ONSET_SHAPES[j][0]), "tau_ms": float(ONSET_SHAPES[j][1])}
             for i in idx:
                 events[i].knees_ms[REFERENCE] = float(onset_by_event[i][0][j])
-    return events, {"onsets": len(onsets), "reasons": reasons, "onset_shapes": shapes, "stop_decel_ms": decel,
-                    "t0_ns": t0}
+    return events, {"onsets": len(onsets), "reasons": reasons, "onset_shapes": shapes, "t0_ns": t0}
 
 
 # --------------------------------------------------------------------------- estimate
