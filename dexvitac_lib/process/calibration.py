@@ -24,7 +24,8 @@ Each knee is a least-squares fit of steady motion that stops (settling over a fe
 :func:`fit_knee`) on the de-jittered host stamps (``sync.fit_clock``: a line through
 host vs device stamps), in a short window around a coarse detection (:func:`stop_knee`).
 Per event and stream the lag of the knee behind the tactile onset is one latency
-sample; the stream's latency is their median (robust to a missed or doubled event) and
+sample (the camera's: its lag behind the pose's knee at the same stop, plus the pose's
+latency); the stream's latency is their median (robust to a missed or doubled event) and
 its confidence interval a bootstrap over the events. Clock drift of every device
 against the host comes from the host-vs-device clock lines (:func:`drift_ppm`).
 
@@ -34,7 +35,8 @@ when a stream has fewer than ``min_events`` usable events or its interval is wid
 
 Output ``rig_calibration.json``: ``latency_ns`` (stream -> int ns, tactile 0) - what
 :func:`load_latencies` returns and alignment subtracts - and per stream ``latency_ms``,
-``ci_ms`` [lo, hi], ``n_events``, ``mad_ms``, ``events_ms`` (every event's lag), plus
+``ci_ms`` [lo, hi], ``n_events``, ``mad_ms``, ``events_ms`` (every event's lag), ``via``
+(the stream its lags were taken against: tactile, or for the camera the pose), plus
 ``drift_ppm`` (and its standard error ``drift_se_ppm``) per device, the sources and the
 configuration.
 """
@@ -566,7 +568,13 @@ def estimate(episodes: Sequence[Episode], config: CalibrationConfig | None = Non
     for s in CALIBRATED:
         if s not in present:
             continue
-        lags = np.array([e.knees_ms[s] - e.knees_ms[REFERENCE] for e in events if s in e.knees_ms])
+        # The camera's knees are far less noisy than a wrist stop's tactile onset (its
+        # frames all see the same stop, ~0.2 ms apart), so it is chained through the pose:
+        # its lag behind the pose at the same stop, plus the pose's latency.
+        via_pose = s == "camera" and "pose" in streams
+        ref = "pose" if via_pose else REFERENCE
+        shift = streams["pose"]["latency_ms"] if via_pose else 0.0
+        lags = np.array([e.knees_ms[s] - e.knees_ms[ref] + shift for e in events if s in e.knees_ms and ref in e.knees_ms])
         kind = "taps" if s == "glove" else "wrist stops"
         n_kind = sum(e.kind == ("tap" if s == "glove" else "stop") for e in events)
         if lags.size < cfg.min_events:
@@ -574,6 +582,8 @@ def estimate(episodes: Sequence[Episode], config: CalibrationConfig | None = Non
             continue
         med = float(np.median(lags))
         lo, hi = _bootstrap_median(lags, cfg)
+        if via_pose:  # the pose's own uncertainty adds
+            lo, hi = lo + streams["pose"]["ci_ms"][0] - shift, hi + streams["pose"]["ci_ms"][1] - shift
         mad = float(1.4826 * np.median(np.abs(lags - med)))
         if hi - lo > cfg.max_ci_ms:
             problems.append(f"{s}: events too inconsistent ({cfg.ci:.0%} interval {lo:.1f}..{hi:.1f} ms, "
@@ -581,7 +591,7 @@ def estimate(episodes: Sequence[Episode], config: CalibrationConfig | None = Non
             continue
         latency_ns[s] = int(round(med * _MS))
         streams[s] = {"latency_ms": round(med, 3), "ci_ms": [round(lo, 3), round(hi, 3)], "n_events": int(lags.size),
-                      "mad_ms": round(mad, 3), "events_ms": [round(float(v), 3) for v in lags]}
+                      "mad_ms": round(mad, 3), "events_ms": [round(float(v), 3) for v in lags], "via": ref}
     if problems:
         raise CalibrationError(f"{where}: calibration refused - " + "; ".join(problems)
                                + f" ({len(events)} landings found: {sum(e.kind == 'tap' for e in events)} taps, "
