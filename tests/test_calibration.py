@@ -118,7 +118,7 @@ def test_latencies_near_truth_on_random_rigs(rigs):
 @pytest.mark.xfail(strict=True, reason="issue #16's 2 ms is not met on every rig: the glove errs by +2.13 ms on "
                    "random rig 12 (a tap's knee from the glove's 0.4 deg noise at 120 Hz is uncertain by ~4 ms, so "
                    "the median of 15 taps by ~1.3 ms); over rigs 11-15 (tests/benchmarks/test_bench_calibration.py) "
-                   "the pose errs by up to 6.3 ms and the camera by up to 4.0 ms")
+                   "|error| median / max: glove 0.62 / 2.13, pose 0.82 / 2.18, camera 3.41 / 4.89 ms")
 def test_latencies_within_2ms_of_truth_on_random_rigs(rigs):
     for rig, s, err, _ in _errors_ms(rigs):
         assert abs(err) <= 2.0, f"{rig} {s}: error {err:+.2f} ms"
