@@ -183,15 +183,36 @@ def write_marker(stage_dir: Path, stage: str, fp: str, summary: dict[str, Any]) 
 
 
 # --------------------------------------------------------------------------- stages
-def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None) -> dict[str, Any]:
-    """The retargeting stage (``retarget/stage.py``) over every aligned episode."""
+def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None,
+                 denoised: Path | None = None) -> dict[str, Any]:
+    """The retargeting stage (``retarget/stage.py``) over every aligned episode (contact-aware
+    where ``denoised`` holds the episode's denoised tactile)."""
     from dexvitac_lib.retarget import stage
 
     kw = {} if config is None else {"config": config}
     from dexvitac_lib.sim.replay import sim_mount_calibration
 
     return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress,
-                                  calibration=sim_mount_calibration, **kw)
+                                  calibration=sim_mount_calibration, denoised_root=denoised,
+                                  glove_calibrations=simulated_glove_calibrations(aligned), **kw)
+
+
+def simulated_glove_calibrations(aligned: Path) -> dict[str, Any]:
+    """Operator -> glove calibration fitted from a prompted-pose recording, for each operator
+    of a simulated session (``sim.sensors.prompted_calibration_recording``: the rig's
+    stand-in for the per-operator Manus calibration a real set-up records before the
+    demonstrations). Episodes of a real session have no ``sim_episode.json``: their
+    operators keep the nominal calibration (a real calibration recording is not read yet)."""
+    from dexvitac_lib.bodies.glove import fit_calibration
+    from dexvitac_lib.io.session import load_session
+    from dexvitac_lib.sim.sensors import prompted_calibration_recording
+
+    try:
+        sess = load_session(json.loads((Path(aligned) / "session_report.json").read_text())["session_dir"])
+    except (OSError, ValueError, KeyError):
+        return {}
+    ops = sorted({r.operator for r in sess.episodes if (sess.episode_dir(r) / "sim_episode.json").exists()})
+    return {op: fit_calibration(*prompted_calibration_recording(op)) for op in ops}
 
 
 def _failed(report: dict[str, Any]) -> dict[str, str]:
@@ -261,7 +282,7 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
         return {"failed": rep["failed"]}
 
     def retarget() -> dict[str, Any]:
-        rep = run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress, cfg.retarget)
+        rep = run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress, cfg.retarget, d["denoise"])
         return {"failed": _failed(rep)}
 
     def export() -> dict[str, Any]:
@@ -273,7 +294,8 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
     plan: list[tuple[str, Callable[[], dict[str, Any]], dict[str, Any], tuple[Path, ...]]] = [
         ("align", align, {"method": cfg.method, "sync": asdict(cfg.sync), "quality": asdict(cfg.quality)}, (session_dir,)),
         ("denoise", denoise_, {"variant": cfg.variant, "denoise": asdict(cfg.denoise)}, (d["align"],)),
-        ("retarget", retarget, {"robot": cfg.robot, "retarget": asdict(cfg.retarget)}, (d["align"],)),
+        ("retarget", retarget, {"robot": cfg.robot, "retarget": asdict(cfg.retarget),
+                                "glove_calibration": "prompted poses (simulated operators)"}, (d["align"], d["denoise"])),
         ("export", export, {"video": asdict(cfg.video)}, (d["align"], d["denoise"], d["retarget"])),
     ]
     status: dict[str, str] = {}

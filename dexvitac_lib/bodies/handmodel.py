@@ -343,6 +343,24 @@ class HandKinematics:
         Jq = (w[:, [1, 2, 0]] * r[..., [2, 0, 1]] - w[:, [2, 0, 1]] * r[..., [1, 2, 0]]) * self._anc3
         return tips, Jq.transpose(0, 2, 1).reshape(-1, self.n_joints) @ self.C
 
+    def pads_and_jacobians(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pad centres and outward pad normals (the pad frames' +z) with their Jacobians in
+        actuator space: ``(tips (n_fingers, 3) m, normals (n_fingers, 3) unit, J_tip
+        (n_fingers * 3, n_actuators) m/rad, J_normal (n_fingers * 3, n_actuators) 1/rad)``."""
+        W = self._frames(self.C @ a + self.b)
+        pads = W[self.tip_anchor] @ self._tip_T
+        tips, normals = pads[:, :3, 3], pads[:, :3, 2]
+        Wj = W[1:]
+        w = (Wj[:, :3, :3] @ self._axis)[:, :, 0]  # joint axes in the base frame
+        r = tips[:, None, :] - Wj[None, :, :3, 3]
+
+        def cross(v: np.ndarray) -> np.ndarray:  # w_m x v_f for every (finger, joint), ancestors only
+            return (w[:, [1, 2, 0]] * v[..., [2, 0, 1]] - w[:, [2, 0, 1]] * v[..., [1, 2, 0]]) * self._anc3
+
+        Jt = cross(r).transpose(0, 2, 1).reshape(-1, self.n_joints) @ self.C
+        Jn = cross(np.broadcast_to(normals[:, None, :], r.shape)).transpose(0, 2, 1).reshape(-1, self.n_joints) @ self.C
+        return tips, normals, Jt, Jn
+
 
 # ------------------------------------------------------------------------ physics -----
 #: Constraint-solver iterations the gear couplings need to hold 0.01 rad under load.

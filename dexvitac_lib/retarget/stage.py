@@ -51,9 +51,11 @@ from scipy.spatial.transform import Rotation
 from dexvitac_lib.io import features
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.io.features import EE_COLUMNS
+from dexvitac_lib.io.streams import FINGERS
 from dexvitac_lib.parallel import map_episodes
 from dexvitac_lib.bodies.arm_ik import ArmIK
 from dexvitac_lib.retarget.arm import incremental_ee_poses
+from dexvitac_lib.retarget.contact import ContactConfig, ContactRetargeter, alignment_errors, contact_weights
 from dexvitac_lib.retarget.human import f_h, frozen_frames
 from dexvitac_lib.retarget.ik import HUMAN_TO_ROBOT_R, HandRetargeter, IKConfig, human_to_robot_targets
 from dexvitac_lib.bodies.robots import RobotConfig, get_robot
@@ -156,6 +158,8 @@ class RetargetConfig:
     warmup_iters: IK passes on the first target before the trajectory starts.
     ik_starts: start configurations tried (home + seeded random); preview_stride: every
     how many frames each start is previewed over the trajectory.
+    contact: contact-aware F_R (:mod:`.contact`) on the frames where the human's pads
+    touch (needs the episode's denoised tactile), or None for plain F_R everywhere.
     """
 
     human: HandParams = field(default_factory=HandParams)
@@ -164,6 +168,7 @@ class RetargetConfig:
     warmup_iters: int = 8
     ik_starts: int = 24
     preview_stride: int = 15
+    contact: ContactConfig | None = field(default_factory=ContactConfig)
 
     def __post_init__(self):
         if min(self.warmup_iters, self.ik_starts, self.preview_stride) < 1:
@@ -186,6 +191,7 @@ class Retargeter:
         self.config = config
         self.spec = self.robot.hand()
         self.hand = HandRetargeter(self.spec, config.ik)
+        self.contact = None if config.contact is None else ContactRetargeter(self.spec, config.contact)
         self._client = p.connect(p.DIRECT)
         self.arm = ArmIK(self._client, self.robot.arm_urdf, self.robot.ee_link)
         self.G = tracker_to_flange(self.robot, config.human)
@@ -243,8 +249,8 @@ class Retargeter:
     # -------------------------------------------------------------- per episode
     def run(self, glove_deg: np.ndarray, glove_frozen: np.ndarray, pos: np.ndarray, quat: np.ndarray,
             pose_held: np.ndarray, t_anchor_ns: np.ndarray, calibration: ArmCalibration | CalibrationProvider | None,
-            glove_calibration: GloveCalibration | None = None, bag_dir: str | Path | None = None
-            ) -> tuple[pd.DataFrame, dict[str, Any]]:
+            glove_calibration: GloveCalibration | None = None, bag_dir: str | Path | None = None,
+            pad_force_n: np.ndarray | None = None) -> tuple[pd.DataFrame, dict[str, Any]]:
         """Retarget one episode's anchor-aligned samples.
 
         Args:
@@ -255,6 +261,8 @@ class Retargeter:
             t_anchor_ns: (N,) int64.
             calibration: a calibration, a provider asked with ``bag_dir`` (module docstring), or
                 None = home.
+            pad_force_n: (N, 5) the human's denoised pad forces at the anchors, N
+                (``FINGERS`` order): with ``config.contact``, contact-aware F_R; None = plain.
         Returns:
             (the retargeted table, the report dict).
         """
@@ -269,6 +277,21 @@ class Retargeter:
         self.hand.reset()
         hand = self.hand.retarget(targets)
         err = pd.Series(hand.fingertip_err_mm).ffill().bfill().to_numpy()  # held: the held frame's error
+        actuators, offset, contact = hand.actuators, np.zeros((N, 3)), None
+        if self.contact is not None and pad_force_n is not None:
+            force = np.asarray(pad_force_n, float)
+            if force.shape != (N, len(FINGERS)):
+                raise ConfigError(f"pad forces must be (N={N}, {len(FINGERS)}) N, got {force.shape}")
+            pick = [FINGERS.index(f) for f in self.spec.fingers]
+            unscaled = human.tips[:, pick] @ HUMAN_TO_ROBOT_R.T
+            normals = human.normals[:, pick] @ HUMAN_TO_ROBOT_R.T
+            weight = contact_weights(force[:, pick], (np.asarray(t_anchor_ns) - t_anchor_ns[0]) / 1e9, self.config.contact)
+            free = targets.copy()
+            bad = ~np.isfinite(free).all(axis=(1, 2))
+            unscaled[bad], normals[bad] = np.nan, np.nan
+            self.contact.reset(hand.actuators[0])
+            contact = self.contact.retarget(free, unscaled, normals, weight, hand.actuators)
+            actuators, offset = contact.actuators, contact.offset_m
 
         R = Rotation.from_quat(quat).as_matrix()
         p_cam, R_cam = pos - pos[0], R @ R[0].T  # relative to the first anchor, in {cam}
@@ -282,8 +305,11 @@ class Retargeter:
         R_t0 = Rotation.from_quat(calibration.tracker0_quat).as_matrix()
         p_trk, R_trk = incremental_ee_poses(p_cam, R_cam, calibration.tracker0_pos, R_t0, calibration.R_c2b,
                                             literal=self.config.literal_eq3)
-        p_fl = p_trk + R_trk @ self.G[:3, 3]
-        q_fl = Rotation.from_matrix(R_trk @ self.G[:3, :3]).as_quat()
+        R_fl = R_trk @ self.G[:3, :3]
+        R_mount = Rotation.from_quat(self.robot.mount_quat).as_matrix()
+        # the contact alignment's wrist offset (hand base frame) moves the flange with it
+        p_fl = p_trk + R_trk @ self.G[:3, 3] + np.einsum("nij,nj->ni", R_fl @ R_mount, offset)
+        q_fl = Rotation.from_matrix(R_fl).as_quat()
 
         ik = self.arm.solve(p_fl, q_fl, q0=self._start_configuration(p_fl, q_fl))
         ee = np.array([np.concatenate(self.arm.fk(q)) for q in ik.q])
@@ -291,7 +317,7 @@ class Retargeter:
 
         data: dict[str, Any] = {"t_anchor_ns": np.asarray(t_anchor_ns, np.int64)}
         for i, c in enumerate(self.columns[1:1 + len(self.spec.actuators)]):
-            data[c] = hand.actuators[:, i]
+            data[c] = actuators[:, i]
         for i, c in enumerate(EE_COLUMNS):
             data[c] = ee[:, i]
         for i in range(ik.q.shape[1]):
@@ -320,7 +346,13 @@ class Retargeter:
             "human_hand_length_m": self.config.human.scale, "robot_hand_length_m": self.spec.hand_length_m,
             "target_scale": round(self.spec.hand_length_m / self.config.human.scale, 6),
             "calibration": calibration.to_dict(), "literal_eq3": self.config.literal_eq3,
+            "contact_aware": contact is not None,
         }
+        if contact is not None:
+            after = alignment_errors(self.contact.kin, actuators, offset, unscaled, normals, contact.weight >= 0.999)
+            report.update(contact_frames=int((contact.weight >= 0.999).any(axis=1).sum()),
+                          wrist_offset_mm=stats(1e3 * np.linalg.norm(offset, axis=1)),
+                          contact_alignment={k: stats(v) for k, v in after.items()})
         return df, report
 
 
@@ -382,7 +414,7 @@ def glove_at_anchors(aligned: str | Path, bag_dir: str | Path | None = None) -> 
 def retarget_episode(aligned: str | Path, bag_dir: str | Path | None = None, robot: str | Retargeter = "inspire_xarm6",
                      out_dir: str | Path | None = None, *, calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibration: GloveCalibration | None = None,
-                     config: RetargetConfig = RetargetConfig()) -> dict[str, Any]:
+                     config: RetargetConfig = RetargetConfig(), denoised: str | Path | None = None) -> dict[str, Any]:
     """Retarget one aligned episode.
 
     Args:
@@ -395,6 +427,8 @@ def retarget_episode(aligned: str | Path, bag_dir: str | Path | None = None, rob
         calibration: an :class:`ArmCalibration`, its JSON file, or a provider (module
             docstring); None = the home calibration.
         glove_calibration: the operator's glove calibration; None = nominal.
+        denoised: the episode's denoise dir (``denoised.npz``, one frame per anchor): the
+            human's pad forces for contact-aware F_R; None = plain F_R.
     Returns:
         the report (also written), with ``episode_id``, ``bag_dir``, ``out_dir``.
     """
@@ -421,11 +455,18 @@ def retarget_episode(aligned: str | Path, bag_dir: str | Path | None = None, rob
     if not np.isfinite(ergo).all(axis=1).any():
         raise RecordingError(f, "no anchor has a finite glove sample", "glove")
 
+    pad_force = None
+    if denoised is not None:
+        from dexvitac_lib.process.denoise import read_denoised
+
+        pad_force = np.asarray(read_denoised(denoised)["force"], np.float64).sum(axis=(2, 3))
+        if len(pad_force) != len(table):
+            raise RecordingError(Path(denoised), f"{len(pad_force)} denoised frames for {len(table)} aligned anchors")
     own = not isinstance(robot, Retargeter)
     engine = Retargeter(robot, config) if own else robot
     try:
         df, report = engine.run(ergo, frozen, pos, quat, ~p_ok, table["t_anchor_ns"].to_numpy(np.int64),
-                                calibration, glove_calibration, bag_dir)
+                                calibration, glove_calibration, bag_dir, pad_force)
     finally:
         if own:
             engine.close()
@@ -442,13 +483,13 @@ _WORKER_ENGINES: dict[tuple, Retargeter] = {}
 
 def _episode_job(args: tuple) -> dict[str, Any]:
     """One episode (in this or a pool process); never raises, returns a status record."""
-    episode_id, task, aligned, bag_dir, robot, out, calibration, glove_cal, config = args
+    episode_id, task, aligned, bag_dir, robot, out, calibration, glove_cal, config, denoised = args
     key = (robot, config)
     try:
         if key not in _WORKER_ENGINES:  # one arm-IK client per process and robot
             _WORKER_ENGINES[key] = Retargeter(robot, config)
         r = retarget_episode(aligned, bag_dir, _WORKER_ENGINES[key], out, calibration=calibration,
-                             glove_calibration=glove_cal, config=config)
+                             glove_calibration=glove_cal, config=config, denoised=denoised)
         return {"status": "retargeted", "task": task,
                 **{k: r[k] for k in ("episode_id", "frames", *FLAG_COLUMNS, "fingertip_err_mm")}}
     except (RecordingError, ConfigError) as exc:  # reported, never dropped
@@ -459,7 +500,8 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
                      out_dir: str | Path | None = None, progress: bool = True, *,
                      calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibrations: dict[str, GloveCalibration] | None = None,
-                     config: RetargetConfig = RetargetConfig(), workers: int = 1) -> dict[str, Any]:
+                     config: RetargetConfig = RetargetConfig(), workers: int = 1,
+                     denoised_root: str | Path | None = None) -> dict[str, Any]:
     """Retarget every aligned episode of a session into ``out_dir/<episode_id>/``.
 
     Args:
@@ -471,6 +513,8 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
             episode, or None (home).
         glove_calibrations: operator name -> glove calibration (others nominal).
         workers: episodes in parallel (processes; 1 = here).
+        denoised_root: the denoise stage's output root (``<episode_id>/denoised.npz``) for
+            contact-aware F_R (episodes without one: plain F_R); None = plain everywhere.
     Returns:
         the session report (``out_dir/retarget_report.json``): per episode status and
         counts, ``totals`` of every flag, ``failed`` {episode_id: reason}.
@@ -498,7 +542,9 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         a = root / rec.episode_id
         if (a / "aligned.parquet").exists():
             jobs.append((rec.episode_id, rec.task, a, sess.episode_dir(rec), robot, out / rec.episode_id, calibration,
-                         (glove_calibrations or {}).get(rec.operator), config))
+                         (glove_calibrations or {}).get(rec.operator), config,
+                         den if denoised_root is not None and (den := Path(denoised_root) / rec.episode_id).is_dir()
+                         else None))
         else:
             results.append({"episode_id": rec.episode_id, "task": rec.task, "status": "missing",
                             "reason": "not aligned"})

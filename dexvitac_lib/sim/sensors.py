@@ -25,6 +25,7 @@ is dominated by the latency differences between devices (camera ~45 ms vs tactil
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -270,6 +271,34 @@ it as ``mount_to_t265`` when the mount pose is given in the optical convention.
 
 _CONF_NOISE_SCALE = np.array([30.0, 10.0, 3.0, 1.0])
 """Noise/drift multiplier per tracker confidence 0..3 (lower confidence, worse tracking)."""
+
+
+def prompted_calibration_recording(operator: str, *, seed: int = 0, hold_s: float = 1.0, rate_hz: float = 120.0,
+                                   pose_sd_deg: float = 3.0, config: GloveConfig = GloveConfig()
+                                   ) -> tuple[np.ndarray, np.ndarray]:
+    """A simulated per-operator glove calibration session, as a real Manus set-up records
+    it: the operator holds each prompted pose (``bodies.glove.prompted_poses``) for
+    ``hold_s`` while the glove (with the operator's own calibration error,
+    ``GloveCalibration.for_operator``, noise and drift) is read at ``rate_hz``.
+
+    A wearer matches a shown pose only approximately: each pose is held with a per-joint
+    error of ``pose_sd_deg`` (our estimate: a few degrees), constant over the hold.
+    Returns (readings (P, S, 20) deg, prompted poses (P, 20) rad) for
+    ``bodies.glove.fit_calibration``.
+    """
+    from dexvitac_lib.bodies.glove import prompted_poses
+
+    rng = np.random.default_rng([seed, zlib.crc32(f"prompted-calibration:{operator}".encode())])
+    poses = prompted_poses()
+    n = max(int(round(hold_s * rate_hz)), 1)
+    model = GloveModel(GloveConfig(config.noise_deg, config.drift_deg_per_sqrt_s, 0.0, config.dropout_mean_s),
+                       GloveCalibration.for_operator(operator), rng)
+    t = (np.arange(n) * (_NS / rate_hz)).astype(np.int64)
+    out = []
+    for q in poses:
+        held = q + np.radians(pose_sd_deg) * rng.standard_normal(q.shape)
+        out.append(model.measure(np.repeat(held[None], n, 0), t)[0])
+    return np.asarray(out, float), poses
 
 
 @dataclass(frozen=True)
