@@ -6,7 +6,7 @@ its own package and any lower layer; packages on the same layer never import eac
     0 foundation  errors, paths, device, parallel, folders, safety, __init__
     1 io          recordings: streams, bag, session, record, drivers, info, truth; the feature contract
     2 bodies      human/robot hand models, glove calibration, arm IK   | process: sync, quality, denoise, calibration
-    3 sim         simulated rig, tasks, robot platform, env            | retarget: F_H, F_R, arm, stage
+    3 sim         simulated rig, tasks, robot platform, env            | retarget: F_H, F_R, contact, arm, stage
     4 dataset     LeRobot v3.0 export, loader, normalisation           | figures: plots of recordings and stages
     5 models      visual anchor, encoders, losses, ACT
     6 train       pretraining, policy training                         | testing: synthetic data generators
