@@ -20,29 +20,25 @@ Time: replay time 0 is the first anchor; the human episode started ~one tactile 
 (17 ms) before it.
 
 Measured (``data/replay/replay_ablation.json``, the ``replay`` CLI; robot successes of
-the human's successful demonstrations, inspire_xarm6):
+the human's 16 successful demonstrations of data/sample, inspire_xarm6, force-limited
+hand + compliant arm; "plain" = the retargeting before contact-aware F_R, "contact" = the
+pipeline's default, contact-aware F_R with per-operator glove calibration):
 
-======================  =========  =======  =========  =====
-variant (layout)        pipetting  erasing  insertion  fruit
-======================  =========  =======  =========  =====
-stiff (position)        0/5        0/3      0/5        0/5
-force_limit             0/1        1/1      0/1        0/1
-admittance              0/1        0/1      0/1        0/1
-force_limit+admittance  0/5        1/3      0/5        0/5
-force_target            0/1        0/1      0/1        0/1
-======================  =========  =======  =========  =====
+==========================  =========  =======  =========  =====
+retargeting, layout         pipetting  erasing  insertion  fruit
+==========================  =========  =======  =========  =====
+plain, position             0/4        1/3      0/5        0/4
+plain, force_target         0/4        0/3      0/5        0/4
+contact, position           0/4        1/3      0/5        0/4
+contact, force_target       0/4        0/3      0/5        0/4
+==========================  =========  =======  =========  =====
 
-(the _0001 episode of each task under every variant; the other 12 human successes of
-data/sample, and 2 erasing episodes re-recorded with current code (seed 2026), under
-stiff and force_limit+admittance; data/sample holds only one erasing success.) Failure modes: pipetting - the
-robot's pads never touch the bulb (0.00 N); insertion - the marker tilts 63-90 deg;
-fruit - crushed through the palm and bare links on the stiff or only force-limited
-platform (10-26 N), not crushed but not grasped (0 of 3 in the basket) with admittance;
-erasing - pressed too hard on the stiff platform (1-12 s above the band, 16-228 N); with
-the force limit (peak 5.1 N) or force limit + admittance (2.3 N) data/sample's episode
-is erased, the two re-recorded ones are under-pressed (coverage 0 % and 8 %). The robot's pads
-carry almost none of the load: bare finger links do (the retargeting's pad placement,
-not addressed here).
+Failure modes: pipetting - the bulb's peak force rises from 0-0.4 N (plain) to 0.4-2.5 N
+(contact) but is held in the band for 0-0.05 s of 0.6-0.9 s; erasing - under-covered (0-88 %, plain 17-88 %);
+insertion - the marker tilts 60-90 deg; fruit - plain never grips (0 of 3 in the basket,
+pads unloaded), contact grips and crushes the first fruit at 5.5-11 N through the bare
+thumb (the robot's pads carry < 2 N): the Inspire thumb's pad can face the index pad only
+to within ~58 deg at best (a grid over its actuator range), so the pinch loads its side.
 """
 from __future__ import annotations
 
