@@ -59,7 +59,8 @@ def test_incomplete_or_stale_stages_are_redone(session, tmp_path):
     (out / "denoised" / pipeline.MARKER_FILE).unlink()
     (out / "denoised" / "half_written.tmp").write_text("x")
     res = pipeline.process(session, out, progress=False, config=_cfg())
-    assert res["stages"] == {"align": "skipped", "denoise": "ran", "retarget": "skipped", "export": "ran"}
+    # the retargeting reads the denoised tactile (contact-aware F_R): it is redone with it
+    assert res["stages"] == {"align": "skipped", "denoise": "ran", "retarget": "ran", "export": "ran"}
     assert not (out / "denoised" / "half_written.tmp").exists()
     # a changed setting redoes that stage and what reads it
     res = pipeline.process(session, out, progress=False, config=_cfg(method="offset"))
@@ -96,7 +97,8 @@ def test_changed_stage_config_or_code_redoes_the_stage(session, tmp_path, monkey
     pipeline.process(session, out, progress=False, config=_cfg())
     # a changed field of a stage's own config (not only method / variant / robot)
     res = pipeline.process(session, out, progress=False, config=_cfg(denoise=DenoiseConfig(k_sigma=3.0)))
-    assert res["stages"] == {"align": "skipped", "denoise": "ran", "retarget": "skipped", "export": "ran"}
+    # the retargeting reads the denoised tactile (contact-aware F_R): it is redone with it
+    assert res["stages"] == {"align": "skipped", "denoise": "ran", "retarget": "ran", "export": "ran"}
     # changed code of a stage (here: its code hash, as an edit of any module it imports gives)
     real = pipeline.code_hash
     monkeypatch.setattr(pipeline, "code_hash", lambda m: real(m) + ("x" if m == pipeline.STAGE_MODULES["retarget"] else ""))
