@@ -34,11 +34,12 @@ contact, force_target       0/4        0/3      0/5        0/4
 ==========================  =========  =======  =========  =====
 
 Failure modes: pipetting - the bulb's peak force rises from 0-0.4 N (plain) to 0.4-2.5 N
-(contact) but is held in the band for 0-0.05 s of 0.6-0.9 s; erasing - under-covered (0-88 %, plain 17-88 %);
-insertion - the marker tilts 60-90 deg; fruit - plain never grips (0 of 3 in the basket,
-pads unloaded), contact grips and crushes the first fruit at 5.5-11 N through the bare
-thumb (the robot's pads carry < 2 N): the Inspire thumb's pad can face the index pad only
-to within ~58 deg at best (a grid over its actuator range), so the pinch loads its side.
+(contact) but is held in the band for 0-0.05 s of the 0.6-0.9 s needed; erasing -
+under-covered (contact 0-88 %, plain 17-88 %); insertion - the marker tilts 60-90 deg;
+fruit - plain never grips (0 of 3 in the basket, pads unloaded), contact grips and crushes
+the first fruit at 5.5-11 N through the bare thumb (its distal link, in both episodes
+checked; the pads carry < 2 N): the Inspire thumb's pad can face the index pad only to
+within ~58 deg at best (a grid over its actuator range), so the pinch loads its side.
 """
 from __future__ import annotations
 
