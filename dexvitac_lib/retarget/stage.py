@@ -4,7 +4,10 @@ Per anchor (tactile frame) of an aligned episode (``sync.py``'s ``aligned.parque
 
 - hand: the glove message ``glove_index`` -> F_H (:mod:`.human`: joint angles, pad
   centres in the wrist frame) -> F_R (:class:`.ik.HandRetargeter`, targets scaled by
-  robot / human hand length) -> actuator angles;
+  robot / human hand length) -> actuator angles; with the episode's denoised tactile,
+  contact-aware F_R (:mod:`.contact`) on the frames where the human's pads touch, whose
+  wrist offset joins the arm's target below (the report's ``contact_alignment``: robot vs
+  human pads on contact frames, and ``wrist_offset_mm``);
 - arm: the T265 message ``pose_index``, relative to the first anchor's pose, -> Eq. 2-3
   (:func:`.arm.incremental_ee_poses`, frame-consistent form unless ``literal_eq3``) for
   the tracker frame, composed with the fixed tracker -> flange transform (the T265 sits
