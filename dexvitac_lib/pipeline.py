@@ -43,7 +43,7 @@ from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.process.quality import QualityConfig
 from dexvitac_lib.reports import StageReport
 from dexvitac_lib.safety import (OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, json_field_is, remove_owned)
-from dexvitac_lib.process.sync import SyncConfig
+from dexvitac_lib.process.sync import SyncConfig, read_session_report
 
 STAGES = ("align", "denoise", "retarget", "export")
 MARKER_FILE = "_COMPLETE.json"
@@ -202,15 +202,36 @@ def read_marker(stage_dir: Path) -> StageReport:
 
 
 # --------------------------------------------------------------------------- stages
-def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None) -> StageReport:
-    """The retargeting stage (``retarget/stage.py``) over every aligned episode."""
+def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None,
+                 denoised: Path | None = None) -> StageReport:
+    """The retargeting stage (``retarget/stage.py``) over every aligned episode (contact-aware
+    where ``denoised`` holds the episode's denoised tactile)."""
     from dexvitac_lib.retarget import stage
 
     kw = {} if config is None else {"config": config}
     from dexvitac_lib.sim.replay import sim_mount_calibration
 
     return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress,
-                                  calibration=sim_mount_calibration, **kw)
+                                  calibration=sim_mount_calibration, denoised_root=denoised,
+                                  glove_calibrations=simulated_glove_calibrations(aligned), **kw)
+
+
+def simulated_glove_calibrations(aligned: Path) -> dict[str, Any]:
+    """Operator -> glove calibration fitted from a prompted-pose recording, for each operator
+    of a simulated session (``sim.sensors.prompted_calibration_recording``: the rig's
+    stand-in for the per-operator Manus calibration a real set-up records before the
+    demonstrations). Episodes of a real session have no ``sim_episode.json``: their
+    operators keep the nominal calibration (a real calibration recording is not read yet)."""
+    from dexvitac_lib.bodies.glove import fit_calibration
+    from dexvitac_lib.io.session import load_session
+    from dexvitac_lib.sim.sensors import prompted_calibration_recording
+
+    try:
+        sess = load_session(read_session_report(aligned).summary["session_dir"])
+    except (RecordingError, ConfigError, KeyError):
+        return {}
+    ops = sorted({r.operator for r in sess.episodes if (sess.episode_dir(r) / "sim_episode.json").exists()})
+    return {op: fit_calibration(*prompted_calibration_recording(op)) for op in ops}
 
 
 def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6", progress: bool = True, *,
@@ -274,7 +295,7 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
                                progress=progress)
 
     def retarget() -> StageReport:
-        return run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress, cfg.retarget)
+        return run_retarget(d["align"], d["retarget"], cfg.robot, cfg.workers, progress, cfg.retarget, d["denoise"])
 
     def export() -> StageReport:
         skip = {k: f"{STAGE_DIRS[s]}: {v}" for s in ("denoise", "retarget") for k, v in read_marker(d[s]).failed.items()}
@@ -285,7 +306,8 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
     plan: list[tuple[str, Callable[[], StageReport], dict[str, Any], tuple[Path, ...]]] = [
         ("align", align, {"method": cfg.method, "sync": asdict(cfg.sync), "quality": asdict(cfg.quality)}, (session_dir,)),
         ("denoise", denoise_, {"variant": cfg.variant, "denoise": asdict(cfg.denoise)}, (d["align"],)),
-        ("retarget", retarget, {"robot": cfg.robot, "retarget": asdict(cfg.retarget)}, (d["align"],)),
+        ("retarget", retarget, {"robot": cfg.robot, "retarget": asdict(cfg.retarget),
+                                "glove_calibration": "prompted poses (simulated operators)"}, (d["align"], d["denoise"])),
         ("export", export, {"video": asdict(cfg.video)}, (d["align"], d["denoise"], d["retarget"])),
     ]
     status: dict[str, str] = {}
