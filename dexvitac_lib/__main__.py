@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 from dexvitac_lib.errors import DexViTacError
+from dexvitac_lib.parallel import add_executor_options, executor_from_args
 
 TASK_NAMES = ("pipetting", "erasing", "insertion", "fruit")
 """The four task scenes (sim/tasks); listed here so the CLI need not import the simulator."""
@@ -93,6 +94,7 @@ def _collect(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--jpeg-quality", type=int, default=None, help="simulated rig: camera JPEG quality 1-100 (default 90)")
     p.add_argument("--operators", nargs="+", default=None, help="simulated rig: operator names, taking turns")
     p.add_argument("--workers", type=int, default=1, help="simulated rig: episodes simulated in parallel processes")
+    add_executor_options(p)
 
     def run(args: argparse.Namespace) -> int:
         from dexvitac_lib.folders import expect_new_folder
@@ -136,6 +138,7 @@ def _align(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--calibration", type=Path, default=None,
                    help="rig_calibration.json from `calibrate`: subtract the rig's measured latencies")
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
+    add_executor_options(p)
 
     def run(args: argparse.Namespace) -> int:
         from dexvitac_lib.folders import expect_folder
@@ -180,6 +183,7 @@ def _denoise(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--out", type=Path, required=True, help="output folder: <episode_id>/denoised.npz")
     p.add_argument("--variant", choices=("dynamic", "static"), default="dynamic", help="baseline estimate")
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
+    add_executor_options(p)
 
     def run(args: argparse.Namespace) -> int:
         from dexvitac_lib.process.denoise import denoise_aligned
@@ -256,6 +260,7 @@ def _process(sub: argparse._SubParsersAction) -> Runner:
                    help="embodiment to retarget to: %(choices)s")
     p.add_argument("--method", choices=("paper", "offset"), default="paper", help="alignment method")
     p.add_argument("--workers", type=int, default=2, help="episodes processed in parallel")
+    add_executor_options(p)
     p.add_argument("--force", action="store_true", help="redo every stage")
     p.add_argument("--allow", action="append", default=[], choices=("recovered", "truncated", "index_mismatch"),
                    help="let episodes whose bag was recovered / is truncated / disagrees with its index into training")
@@ -291,6 +296,7 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--calibration", type=Path, default=None, help="R_c2b calibration JSON (default: the simulated rig's exact mount for simulated "
                         "episodes, else the arm's home pose)")
     p.add_argument("--workers", type=int, default=1, help="episodes retargeted in parallel")
+    add_executor_options(p)
     p.add_argument("--replay", action="store_true", help="then replay each episode on the simulated robot (success per task)")
 
     def run(args: argparse.Namespace) -> int:
@@ -334,12 +340,14 @@ def _replay(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--episodes", nargs="+", default=None, help="episode ids (default: the human's successes)")
     p.add_argument("--out", type=Path, default=None, help="results JSON (rewritten after every episode)")
     p.add_argument("--traces", nargs="+", default=(), help="episode ids whose pad-force traces go into --out")
+    p.add_argument("--workers", type=int, default=1, help="replays in parallel")
+    add_executor_options(p)
 
     def run(args: argparse.Namespace) -> int:
         from dexvitac_lib.sim.replay import ablation_table, replay_ablation
 
         rep = replay_ablation(args.processed, variants=args.variants, episodes=args.episodes, out_file=args.out,
-                              traces=args.traces)
+                              traces=args.traces, workers=args.workers)
         print(ablation_table(rep).to_string(index=False))
         return 0
 
@@ -389,6 +397,7 @@ def _evaluate(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--seed-start", type=int, default=1_000_000, help="scene seed of trial 0 (held out from training)")
     p.add_argument("--out", type=Path, required=True, help="folder for trials.csv, summary.json, videos/")
     p.add_argument("--workers", type=int, default=1, help="rollouts in parallel (processes)")
+    add_executor_options(p)
     p.add_argument("--video", action="store_true", help="an MP4 of each task's first trial (fisheye + tactile)")
     p.add_argument("--dataset", type=Path, default=None, help="a checkpoint's training export (its seeds are held out)")
     p.add_argument("--demos", type=Path, default=None, help="oracle: a processed folder with retargeted demos")
@@ -526,6 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        executor_from_args(args)  # --workers/--backend/--ray-address -> a parallel.Executor
         return int(args.run(args) or 0)
     except DexViTacError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -62,7 +62,8 @@ class ProcessConfig:
 
     robot: embodiment name (``retarget.robot_names()``). method: alignment method
     ("paper" / "offset"). variant: denoising baseline ("dynamic" / "static").
-    workers: episodes processed in parallel. video: export encoder settings.
+    workers: episodes processed in parallel, or a ``parallel.Executor`` (backend, address,
+    retries; it changes where episodes run, never what they give). video: export encoder settings.
     sync / quality / denoise / retarget: the stages' own configs (every field goes into
     the stage's fingerprint; the gate's ``allow_*`` options let recovered, truncated or
     index-mismatched episodes into training).
@@ -71,7 +72,7 @@ class ProcessConfig:
     robot: str = "inspire_xarm6"
     method: str = "paper"
     variant: str = "dynamic"
-    workers: int = 2
+    workers: Any = 2  # int | parallel.Executor
     video: VideoConfig = field(default_factory=VideoConfig)
     sync: SyncConfig = field(default_factory=SyncConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
@@ -88,8 +89,9 @@ class ProcessConfig:
             raise ConfigError(f"ProcessConfig: unknown alignment method {self.method!r} (choose from {sorted(METHODS)})")
         if self.variant not in VARIANTS:
             raise ConfigError(f"ProcessConfig: unknown denoising variant {self.variant!r} (choose from {VARIANTS})")
-        if self.workers < 1:
-            raise ConfigError(f"ProcessConfig: workers must be >= 1, got {self.workers}")
+        from dexvitac_lib.parallel import as_executor
+
+        as_executor(self.workers)  # ConfigError naming a bad count
 
 
 # --------------------------------------------------------------------------- markers
@@ -183,7 +185,7 @@ def write_marker(stage_dir: Path, stage: str, fp: str, summary: dict[str, Any]) 
 
 
 # --------------------------------------------------------------------------- stages
-def run_retarget(aligned: Path, out: Path, robot: str, workers: int, progress: bool, config=None) -> dict[str, Any]:
+def run_retarget(aligned: Path, out: Path, robot: str, workers: Any, progress: bool, config=None) -> dict[str, Any]:
     """The retargeting stage (``retarget/stage.py``) over every aligned episode."""
     from dexvitac_lib.retarget import stage
 

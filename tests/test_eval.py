@@ -189,7 +189,7 @@ def test_a_crashed_rollout_and_a_killed_worker_are_error_records_and_the_others_
     assert [r["seed"] for r in recs] == [11, 12, 13, 14]
     assert [r["status"] for r in recs] == ["ok", "error", "error", "ok"]
     assert "RuntimeError: policy blew up" in recs[1]["error"]
-    assert "worker process died" in recs[2]["error"] and str(-signal.SIGKILL) in recs[2]["error"]
+    assert "died (killed by SIGKILL" in recs[2]["error"] and "gave up after 2 attempts" in recs[2]["error"]
     assert not recs[1]["success"] and recs[0]["failure_mode"] == "coverage"
 
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import multiprocessing as mp
 import os
 import subprocess
 import sys
@@ -39,14 +38,13 @@ import time
 import traceback
 from collections import Counter
 from dataclasses import asdict, dataclass, replace
-from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from dexvitac_lib.errors import ConfigError, DexViTacError, RecordingError
+from dexvitac_lib.parallel import Executor, as_executor, map_episodes
 from dexvitac_lib.eval.rollout import (DEFAULT_ROBOT, HoldPolicy, OraclePolicy, Policy, RolloutConfig, Trial, run_rollout)
 
 TASKS = ("pipetting", "erasing", "insertion", "fruit")
@@ -252,73 +250,17 @@ def error_record(trial: Trial, error: str, wall_s: float = 0.0) -> dict[str, Any
             "wall_s": round(wall_s, 3)}
 
 
-def _worker(conn, parent_pid: int) -> None:
-    """A rollout process: runs the jobs it is sent until it receives None."""
-    from dexvitac_lib.parallel import _die_with_parent
-
-    _die_with_parent(parent_pid)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-    while True:
-        job = conn.recv()
-        if job is None:
-            return
-        conn.send(run_job(job))
-
-
-def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True) -> list[dict[str, Any]]:
-    """Every job's record, in job order. ``workers`` > 1: that many rollout processes
-    (spawned, so no simulator state is shared), each fed one job at a time; a worker that
-    dies mid-rollout (killed, out of memory) gives its trial an error record and is
-    replaced, and the other trials complete."""
-    results: list[dict[str, Any] | None] = [None] * len(jobs)
-    with tqdm(total=len(jobs), desc="evaluate", unit="trial", disable=not progress) as bar:
-        if workers <= 1 or len(jobs) <= 1:
-            for i, job in enumerate(jobs):
-                results[i] = run_job(job)
-                bar.update()
-            return results  # type: ignore[return-value]
-        ctx = mp.get_context("spawn")
-        queue = list(range(len(jobs)))[::-1]
-        busy: dict[Any, tuple[Any, int]] = {}  # connection -> (process, job index)
-
-        def launch() -> None:
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, os.getpid()), daemon=True)
-            proc.start()
-            child.close()
-            give(parent, proc)
-
-        def give(conn, proc) -> None:
-            if queue:
-                i = queue.pop()
-                conn.send(jobs[i])
-                busy[conn] = (proc, i)
-            else:
-                conn.send(None)
-                conn.close()
-                proc.join(timeout=10)
-
-        for _ in range(min(workers, len(jobs))):
-            launch()
-        while busy:
-            ready = wait([*busy, *(proc.sentinel for proc, _ in busy.values())])
-            for conn in [c for c in busy if c in ready or busy[c][0].sentinel in ready]:
-                proc, i = busy.pop(conn)
-                try:
-                    results[i] = conn.recv()
-                    bar.update()
-                    give(conn, proc)
-                    continue
-                except (EOFError, OSError):  # the worker died mid-rollout
-                    proc.join(timeout=10)
-                    results[i] = error_record(jobs[i].trial, f"worker process died (exit code {proc.exitcode})")
-                    bar.update()
-                    conn.close()
-                    if queue:
-                        launch()
-    return results  # type: ignore[return-value]
+def run_jobs(jobs: Sequence[Job], workers: "int | Executor" = 1, progress: bool = True,
+             out: str | Path | None = None) -> list[dict[str, Any]]:
+    """Every job's record, in job order. ``workers`` > 1 (or an Executor): rollout processes
+    (spawned, so no simulator state is shared) or Ray tasks, fed one job at a time; a worker
+    that dies mid-rollout (killed, out of memory) is replaced and its trial rerun up to the
+    executor's ``retries``, then recorded as an error, and the other trials complete.
+    ``out``: the output folder (refused while another run locks it)."""
+    return map_episodes(run_job, jobs, workers, "evaluate", progress, unit="trial", start="spawn",
+                        lost=lambda job, why: error_record(job.trial, why), outputs=[] if out is None else [out],
+                        inputs=lambda job: (job.source.demos, job.source.dataset, job.source.visual_weights,
+                                            None if job.source.builtin else job.source.policy))
 
 
 # ----------------------------------------------------------------- summary ----
@@ -379,20 +321,19 @@ class EvalConfig:
 
     Attributes:
         tasks: the tasks; trials: per task; seed_start: the first scene seed; workers:
-        rollout processes; video: an MP4 of each task's first trial; rollout: how
+        rollout processes or an Executor; video: an MP4 of each task's first trial; rollout: how
         rollouts run (camera, duration cap).
     """
 
     tasks: tuple[str, ...] = TASKS
     trials: int = 30
     seed_start: int = 1_000_000
-    workers: int = 1
+    workers: "int | Executor" = 1
     video: bool = False
     rollout: RolloutConfig = RolloutConfig()
 
     def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        as_executor(self.workers)  # ConfigError naming a bad count
 
 
 def evaluate(source: PolicySource, out_dir: str | Path, cfg: EvalConfig = EvalConfig(), *,
@@ -421,7 +362,7 @@ def evaluate(source: PolicySource, out_dir: str | Path, cfg: EvalConfig = EvalCo
         if cfg.video and first[t.task] == t.index:
             rc = replace(rc, camera_size=rc.camera_size or (160, 160), record_frames=True)
         jobs.append(Job(source, t, rc))
-    records = run_jobs(jobs, cfg.workers, progress)
+    records = run_jobs(jobs, cfg.workers, progress, out=out)
     videos = {}
     for r in records:
         frames = r.pop("frames", None)

@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.parallel import Executor, map_episodes
 from dexvitac_lib.safety import check_disjoint
 from dexvitac_lib.io.streams import NEWTONS_PER_COUNT, TACTILE_FRAME_HZ, TACTILE_SHAPE
 from dexvitac_lib.process import aligned
@@ -459,7 +459,7 @@ def _job(args: tuple) -> dict[str, Any]:
 
 
 def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: DenoiseConfig | None = None,
-                    variant: str = "dynamic", workers: int = 2, progress: bool = True) -> dict[str, Any]:
+                    variant: str = "dynamic", workers: int | Executor = 2, progress: bool = True) -> dict[str, Any]:
     """Denoise every ``aligned_root/<episode_id>/`` into ``out_root/<episode_id>/``.
 
     Returns ``{"episodes": [per-episode reports / errors], "failed": {id: error}}`` and
@@ -469,7 +469,8 @@ def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: Deno
     check_disjoint([root], out, input_what="aligned folder")  # never write into what is read
     dirs = sorted(p.parent for p in root.glob("*/aligned.parquet"))
     jobs = [(d.name, str(d), str(out / d.name), config, variant) for d in dirs]
-    results = map_episodes(_job, jobs, workers, "denoise", progress)
+    results = map_episodes(_job, jobs, workers, "denoise", progress, inputs=lambda j: [j[1]], outputs=[out],
+                           lost=lambda j, why: {"episode_id": j[0], "status": "error", "error": why})
     report = {"episodes": results, "failed": {r["episode_id"]: r["error"] for r in results if r["status"] == "error"}}
     out.mkdir(parents=True, exist_ok=True)
     (out / DENOISE_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True, default=str))

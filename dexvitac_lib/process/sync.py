@@ -75,7 +75,7 @@ import numpy as np
 import pandas as pd
 
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.parallel import Executor, map_episodes
 from dexvitac_lib.process.quality import estimated_drops
 from dexvitac_lib.safety import check_disjoint
 from dexvitac_lib.io.streams import ERGONOMICS, STREAMS, TACTILE_FRAME_HZ, Episode
@@ -711,7 +711,7 @@ def pool_latencies(diags: list[dict[str, dict[str, Any]]], pairs: tuple[tuple[st
     return out
 
 
-def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "paper", workers: int = 2,
+def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "paper", workers: int | Executor = 2,
                   progress: bool = True, config: SyncConfig | None = None, quality_config=None,
                   pool: bool = True, calibration: str | Path | None = None) -> dict[str, Any]:
     """Align every episode of a session in parallel; write ``out_dir/session_report.json``.
@@ -723,7 +723,7 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
 
     Args:
         session_dir: folder with session.json; out_dir: output root; method: "paper" /
-        "offset"; workers: processes (1 = in this process); progress: tqdm bars;
+        "offset"; workers: processes (1 = in this process) or an Executor; progress: tqdm bars;
         pool: ``offset`` only - first estimate latencies on every episode, then align all
         with the session medians (:func:`pool_latencies`); streams given in
         ``config.latency_ns`` are kept as given.
@@ -748,12 +748,15 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     to_estimate = [p for p in config.latency_pairs if p[0] not in config.latency_ns]
     if method == "offset" and pool and config.estimate_latency and to_estimate:
         est = map_episodes(_latency_job, [(r.episode_id, str(sess.episode_dir(r)), config) for r in sess.episodes],
-                        workers, "latency", progress)
+                           workers, "latency", progress, inputs=lambda j: [j[1]], outputs=[out],
+                           lost=lambda j, why: {"episode_id": j[0], "error": why})
         pooled = pool_latencies([e.get("latency", {}) for e in est], config.latency_pairs)
         config = replace(config, latency_ns={**pooled, **config.latency_ns})
     jobs = [(r.episode_id, str(sess.episode_dir(r)), str(out / r.episode_id), method, config, quality_config)
             for r in sess.episodes]
-    results = map_episodes(_episode_job, jobs, workers, f"align ({method})", progress)
+    results = map_episodes(_episode_job, jobs, workers, f"align ({method})", progress, inputs=lambda j: [j[1]],
+                           outputs=[out], lost=lambda j, why: {"episode_id": j[0], "status": "error", "passed": False,
+                                                               "reasons": [why]})
     report = {
         "method": method,
         "session_dir": str(session_dir),

@@ -51,7 +51,7 @@ from scipy.spatial.transform import Rotation
 from dexvitac_lib.io import features
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.io.features import EE_COLUMNS
-from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.parallel import Executor, map_episodes
 from dexvitac_lib.bodies.arm_ik import ArmIK
 from dexvitac_lib.retarget.arm import incremental_ee_poses
 from dexvitac_lib.retarget.human import f_h, frozen_frames
@@ -459,7 +459,7 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
                      out_dir: str | Path | None = None, progress: bool = True, *,
                      calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibrations: dict[str, GloveCalibration] | None = None,
-                     config: RetargetConfig = RetargetConfig(), workers: int = 1) -> dict[str, Any]:
+                     config: RetargetConfig = RetargetConfig(), workers: int | Executor = 1) -> dict[str, Any]:
     """Retarget every aligned episode of a session into ``out_dir/<episode_id>/``.
 
     Args:
@@ -470,7 +470,7 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         calibration: one calibration for every episode (file or object), a provider asked per
             episode, or None (home).
         glove_calibrations: operator name -> glove calibration (others nominal).
-        workers: episodes in parallel (processes; 1 = here).
+        workers: episodes in parallel (processes; 1 = here) or an Executor.
     Returns:
         the session report (``out_dir/retarget_report.json``): per episode status and
         counts, ``totals`` of every flag, ``failed`` {episode_id: reason}.
@@ -502,7 +502,9 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         else:
             results.append({"episode_id": rec.episode_id, "task": rec.task, "status": "missing",
                             "reason": "not aligned"})
-    results += map_episodes(_episode_job, jobs, workers, f"retarget ({robot})", progress)
+    results += map_episodes(_episode_job, jobs, workers, f"retarget ({robot})", progress, inputs=lambda j: j[2:4],
+                            outputs=[out], lost=lambda j, why: {"episode_id": j[0], "task": j[1], "status": "error",
+                                                                "reason": why})
     done = [r for r in results if r["status"] == "retargeted"]
     report = {"robot": robot, "session_dir": str(session_dir), "aligned_root": str(root), "episodes": results,
               "totals": {k: int(sum(r[k] for r in done)) for k in ("frames", *FLAG_COLUMNS)},
@@ -512,7 +514,8 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
     return report
 
 
-def retarget_aligned(aligned_root: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6", workers: int = 1,
+def retarget_aligned(aligned_root: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6",
+                     workers: int | Executor = 1,
                      progress: bool = True, session_dir: str | Path | None = None, **kw: Any) -> dict[str, Any]:
     """:func:`retarget_session` with the argument order of the other stages' ``*_aligned``
     entry points (the session found from the aligned root's report)."""

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import zlib
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
@@ -29,6 +28,7 @@ import numpy as np
 
 from dexvitac_lib.errors import ConfigError
 from dexvitac_lib.io.session import EpisodeRecord, Session
+from dexvitac_lib.parallel import Executor, as_executor, iter_episodes
 from dexvitac_lib.sim.rig import SIM_EPOCH_NS, RigConfig, SimulatedEpisode, simulate_episode, write_episode
 
 RESET_MEDIAN_S = 4.5
@@ -67,7 +67,7 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
                     camera: bool = True, camera_size: tuple[int, int] = (224, 224),
                     operators: Sequence[str] = ("op1", "op2"), environment: str = "sim_lab",
                     progress: bool = True, duration_s: float | None = None,
-                    config: RigConfig | None = None, workers: int = 1) -> Session:
+                    config: RigConfig | None = None, workers: int | Executor = 1) -> Session:
     """Record a session of simulated demonstrations.
 
     Args:
@@ -82,9 +82,11 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
         progress: show a tqdm progress bar.
         duration_s: cut every episode at this many simulated seconds (None: full demos).
         config: sensor models for every episode.
-        workers: episodes simulated at once, in that many processes (1: in this one).
-            Each episode depends on its seed alone and the session writes them in plan
-            order, so the session is the same for any number of workers.
+        workers: episodes simulated at once, in that many processes (1: in this one), or an
+            Executor (a Ray cluster). Each episode depends on its seed alone and the session
+            writes them in plan order, so the session is the same for any number of workers
+            and either backend. The driver writes the bags (episodes follow each other on one
+            session clock), so simulated episodes travel back to it.
     Returns:
         the saved :class:`~dexvitac_lib.io.session.Session` (``session.json`` is rewritten
         after every episode, so an interrupted session keeps what it recorded).
@@ -92,8 +94,7 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
     from tqdm import tqdm
 
     names = task_list(task)
-    if int(workers) < 1:
-        raise ConfigError(f"workers must be >= 1, got {workers}")
+    workers = as_executor(workers)
     if int(episodes) < 1:
         raise ConfigError(f"episodes must be >= 1, got {episodes}")
     operators = list(operators)
@@ -114,9 +115,8 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
              config) for name, i in plan]
     bar = tqdm(plan, desc="collect", unit="ep", disable=not progress)
     n_ok = 0
-    pool = ProcessPoolExecutor(max_workers=int(workers)) if int(workers) > 1 and len(jobs) > 1 else None
+    sims = iter_episodes(_simulate_job, jobs, workers, outputs=[session.root])
     try:
-        sims = pool.map(_simulate_job, jobs) if pool is not None else map(_simulate_job, jobs)
         for k, ((name, i), sim) in enumerate(zip(plan, sims)):
             if k > 0:
                 gap = timing.uniform(*TASK_SWITCH_S) if name != plan[k - 1][0] else reset_time_s(timing)
@@ -134,8 +134,7 @@ def collect_session(task: str | Sequence[str], episodes: int, seed: int, out_dir
             bar.set_postfix(task=name, success=f"{n_ok}/{k + 1}")
             clock_ns = end_ns
     finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+        sims.close()
     bar.close()
     return session
 

@@ -55,7 +55,7 @@ import numpy as np
 import pandas as pd
 
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.parallel import Executor, iter_episodes, map_episodes
 from dexvitac_lib.sim import world
 
 SIDECAR_FILE = "sim_episode.json"
@@ -283,9 +283,14 @@ def _replay_job(args: tuple) -> dict[str, Any]:
         return {"episode_id": episode_id, "task": task, "status": "error", "reason": str(exc)}
 
 
+def _lost(job: tuple, why: str) -> dict[str, Any]:
+    """The record of a replay whose worker died on every attempt."""
+    return {"episode_id": job[0], "task": job[1], "status": "error", "reason": why}
+
+
 def replay_session(retarget_root: str | Path, session_dir: str | Path, *, robot: str | None = None,
                    out_dir: str | Path | None = None, duration_s: float | None = None,
-                   episodes: Sequence[str] | None = None, workers: int = 1, progress: bool = True,
+                   episodes: Sequence[str] | None = None, workers: int | Executor = 1, progress: bool = True,
                    layout: str = "position", denoised_root: str | Path | None = None,
                    controllers: dict[str, Any] | None = None) -> dict[str, Any]:
     """Replay the retargeted episodes of a session; success per task.
@@ -297,7 +302,7 @@ def replay_session(retarget_root: str | Path, session_dir: str | Path, *, robot:
         out_dir: where ``replay_report.json`` goes (default ``retarget_root``).
         duration_s: cut every replay at this length (quick checks).
         episodes: episode ids to replay (default: all of the session).
-        workers: episodes in parallel (processes; 1 = here).
+        workers: episodes in parallel (processes; 1 = here) or an Executor.
         layout, controllers: as :func:`replay_episode`.
         denoised_root: ``<episode_id>/denoised.npz`` (default: ``denoised/`` beside
             ``retarget_root``, the processed folder's layout), for the force targets.
@@ -313,9 +318,10 @@ def replay_session(retarget_root: str | Path, session_dir: str | Path, *, robot:
     den = Path(denoised_root) if denoised_root is not None else root.parent / "denoised"
     jobs = [(r.episode_id, r.task, root / r.episode_id, sess.episode_dir(r), robot, duration_s, layout,
              den / r.episode_id if (den / r.episode_id).is_dir() else None, controllers) for r in recs]
-    results: list[dict[str, Any]] = map_episodes(_replay_job, jobs, workers, "replay", progress)
-    report = {"robot": robot, "layout": layout, "episodes": results, "per_task": success_table(results)}
     out = Path(out_dir) if out_dir is not None else root
+    results: list[dict[str, Any]] = map_episodes(
+        _replay_job, jobs, workers, "replay", progress, inputs=lambda j: j[2:4], outputs=[out], lost=_lost)
+    report = {"robot": robot, "layout": layout, "episodes": results, "per_task": success_table(results)}
     out.mkdir(parents=True, exist_ok=True)
     (out / REPLAY_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     return report
@@ -354,7 +360,8 @@ def ablation_variants() -> dict[str, tuple[str, dict[str, Any]]]:
 def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = None,
                     episodes: Sequence[str] | None = None, successful_only: bool = True,
                     duration_s: float | None = None, out_file: str | Path | None = None,
-                    traces: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
+                    traces: Sequence[str] = (), progress: bool = True,
+                    workers: int | Executor = 1) -> dict[str, Any]:
     """Replay a processed session's episodes under each ablation variant.
 
     Args:
@@ -365,6 +372,7 @@ def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = N
         duration_s: cut each replay (quick checks).
         out_file: write the results (JSON) there, rewritten after every episode.
         traces: episode ids whose force traces (:func:`replay_episode`'s, at 10 Hz) are kept.
+        workers: replays in parallel (processes; 1 = here) or an Executor.
     Returns:
         {"variants": {name: {"layout", "per_task", "episodes": [...]}}} with per_task as
         :func:`success_table`.
@@ -385,17 +393,19 @@ def replay_ablation(processed: str | Path, *, variants: Sequence[str] | None = N
             and (not successful_only or episodes is not None or r.outcome == "success")]
     report: dict[str, Any] = {"session": str(layout.session_dir), "variants": {}}
     bar = tqdm(total=len(names) * len(recs), desc="replay ablation", disable=not progress)
-    for name in names:
-        lay, ctrl = table[name]
-        rows = []
-        for r in recs:
-            res = _replay_job((r.episode_id, r.task, layout.retargeted / r.episode_id, sess.episode_dir(r), None,
-                               duration_s, lay, layout.denoised / r.episode_id, ctrl, r.episode_id in set(traces)))
-            rows.append(res)
-            report["variants"][name] = {"layout": lay, "episodes": rows, "per_task": success_table(rows)}
-            if out_file is not None:
-                Path(out_file).write_text(json.dumps(report, indent=2, sort_keys=True, default=str) + "\n")
-            bar.update(1)
+    plan = [(name, *table[name]) for name in names for _ in recs]
+    jobs = [(r.episode_id, r.task, layout.retargeted / r.episode_id, sess.episode_dir(r), None, duration_s,
+             table[name][0], layout.denoised / r.episode_id, table[name][1], r.episode_id in set(traces))
+            for name in names for r in recs]
+    rows: dict[str, list[dict[str, Any]]] = {}
+    results = iter_episodes(_replay_job, jobs, workers, inputs=lambda j: j[2:4], lost=_lost,
+                            outputs=[] if out_file is None else [Path(out_file).parent])
+    for (name, lay, _), res in zip(plan, results):
+        rows.setdefault(name, []).append(res)
+        report["variants"][name] = {"layout": lay, "episodes": rows[name], "per_task": success_table(rows[name])}
+        if out_file is not None:
+            Path(out_file).write_text(json.dumps(report, indent=2, sort_keys=True, default=str) + "\n")
+        bar.update(1)
     bar.close()
     return report
 

@@ -1,0 +1,199 @@
+"""The executor behind every per-episode stage: the local pool and Ray give the same
+outputs, a killed worker is retried then recorded, a locked output or a worker that cannot
+see the data is refused, and the CLI's bad cluster options are one line each."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dataset_fixtures import make_session
+from dexvitac_lib import parallel, pipeline
+from dexvitac_lib.__main__ import main
+from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.io.session import load_session
+from dexvitac_lib.parallel import DataLocalityError, Executor, WorkerLost, map_episodes
+from dexvitac_lib.process import sync
+from dexvitac_lib.safety import LOCK_FILE
+from dexvitac_lib.testing.worker_faults import kill_worker, lost_record
+
+try:
+    import ray  # noqa: F401
+
+    HAVE_RAY = True
+except ImportError:
+    HAVE_RAY = False
+needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="ray is optional and not installed here "
+                                                   "(pip install -r requirements-ray.txt)")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    return make_session(tmp_path_factory.mktemp("scale") / "session", episodes=2, duration_s=1.5, seed=7)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One local Ray cluster of 2 CPUs for the module (starting one takes many seconds here)."""
+    if not HAVE_RAY:
+        pytest.skip("ray is optional and not installed here (pip install -r requirements-ray.txt)")
+    ex = Executor(backend="ray", workers=2, retries=1)
+    parallel.ray_connect(ex)
+    yield ex
+    ray.shutdown()
+
+
+def tree(folder: Path) -> dict[str, bytes]:
+    """Every file's bytes; a stage marker by its stage and summary (its fingerprint hashes
+    the input files' mtimes, which differ between any two runs)."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if not p.is_file() or p.name == "_COMPLETE.json":  # the export's completion stamp holds its time
+            continue
+        data = p.read_bytes()
+        if p.name == pipeline.MARKER_FILE:
+            doc = json.loads(data)
+            data = json.dumps([doc["stage"], doc["summary"]], sort_keys=True).encode()
+        out[p.relative_to(folder).as_posix()] = data
+    return out
+
+
+def _jobs(folder: Path, kills: dict[int, int], n: int = 4) -> list[tuple[str, int, int]]:
+    folder.mkdir(exist_ok=True)
+    return [(str(folder), i, kills.get(i, 0)) for i in range(n)]
+
+
+# ------------------------------------------------------------------- the interface
+def test_executor_settings_are_validated():
+    with pytest.raises(ConfigError, match="unknown backend 'dask'"):
+        Executor(backend="dask")
+    with pytest.raises(ConfigError, match="workers must be an integer >= 1"):
+        Executor(workers=0)
+    with pytest.raises(ConfigError, match="retries must be an integer >= 0"):
+        Executor(retries=-1)
+    with pytest.raises(ConfigError, match="needs --backend ray"):
+        Executor(address="10.0.0.1:6379")
+    with pytest.raises(ConfigError, match="workers must be an integer >= 1, got 0"):
+        pipeline.ProcessConfig(workers=0)
+    assert parallel.as_executor(3) == Executor(workers=3)
+
+
+# ------------------------------------------------------------------- faults
+def test_local_pool_retries_a_killed_worker_then_records_the_job_as_failed(tmp_path):
+    """Job 1's worker is SIGKILLed once (retried, succeeds), job 2's on every attempt."""
+    res = map_episodes(kill_worker, _jobs(tmp_path / "k", {1: 1, 2: 9}), Executor(workers=2, retries=1), "t",
+                       progress=False, lost=lost_record)
+    assert [r["value"] for r in res] == [0, 1, 2, 3]
+    assert [r.get("attempts") for r in res] == [1, 2, None, 1]
+    assert res[2]["status"] == "error"
+    assert f"on {socket.gethostname()} died (killed by SIGKILL" in res[2]["error"]
+    assert "gave up after 2 attempts" in res[2]["error"]
+    # no retries: the first kill is final; no failure record: the map raises
+    res0 = map_episodes(kill_worker, _jobs(tmp_path / "k0", {1: 1}), Executor(workers=2, retries=0), "t",
+                        progress=False, lost=lost_record)
+    assert res0[1]["status"] == "error" and "after 1 attempts" in res0[1]["error"] and res0[3]["attempts"] == 1
+    with pytest.raises(WorkerLost, match="killed by SIGKILL"):
+        map_episodes(kill_worker, _jobs(tmp_path / "k1", {0: 9}), Executor(workers=2, retries=0), "t", progress=False)
+
+
+def _kill_once_then_align(bag_dir, out_dir, *args, **kw):
+    """sync.align_episode_dir, but the first attempt on the first episode SIGKILLs its worker."""
+    flag = Path(out_dir).parent.parent / f"killed-{Path(out_dir).name}"
+    if Path(out_dir).name.endswith("0000") and (os.environ.get("KILL_ALWAYS") or not flag.exists()):
+        flag.touch()
+        os.kill(os.getpid(), 9)
+    return _ALIGN(bag_dir, out_dir, *args, **kw)
+
+
+_ALIGN = sync.align_episode_dir
+
+
+def test_a_worker_killed_mid_episode_in_a_stage_is_rerun_or_recorded(session, tmp_path, monkeypatch):
+    clean = sync.align_session(session, tmp_path / "clean" / "aligned", workers=2, progress=False)
+    monkeypatch.setattr(sync, "align_episode_dir", _kill_once_then_align)  # the forked workers inherit it
+    again = sync.align_session(session, tmp_path / "killed" / "aligned", workers=2, progress=False)
+    assert (tmp_path / "killed" / "killed-pipetting_0000").exists()  # it was killed, and rerun
+    assert again["training_episodes"] == clean["training_episodes"]
+    assert tree(tmp_path / "killed" / "aligned") == {k: v.replace(b"/clean/", b"/killed/")
+                                                     for k, v in tree(tmp_path / "clean" / "aligned").items()}
+    monkeypatch.setenv("KILL_ALWAYS", "1")
+    lost = sync.align_session(session, tmp_path / "lost" / "aligned", workers=2, progress=False)
+    assert list(lost["failed"]) == ["pipetting_0000"]
+    assert "killed by SIGKILL" in lost["failed"]["pipetting_0000"][0]
+    assert lost["training_episodes"] == ["pipetting_0001"]  # the rest of the session completed
+
+
+@needs_ray
+def test_ray_retries_a_killed_worker_then_records_the_job_as_failed(tmp_path, ray_cluster):
+    res = map_episodes(kill_worker, _jobs(tmp_path / "k", {1: 1, 2: 9}), ray_cluster, "t", progress=False,
+                       lost=lost_record)
+    assert [r["value"] for r in res] == [0, 1, 2, 3]
+    assert [r.get("attempts") for r in res] == [1, 2, None, 1]
+    assert res[2]["status"] == "error" and "Ray worker died" in res[2]["error"]
+    assert "gave up after 2 attempts" in res[2]["error"]
+
+
+# ------------------------------------------------------------------- both backends
+@needs_ray
+def test_process_gives_the_same_outputs_on_both_backends(session, tmp_path, ray_cluster):
+    outs = {}
+    for name, ex in (("local", Executor(workers=2)), ("ray", ray_cluster)):
+        res = pipeline.process(session, tmp_path / name, progress=False, config=pipeline.ProcessConfig(workers=ex))
+        assert res["episodes"] == 2 and res["stages"] == dict.fromkeys(pipeline.STAGES, "ran")
+        outs[name] = tree(tmp_path / name)
+    assert outs["local"].keys() == outs["ray"].keys()
+    differ = [k for k in outs["local"] if outs["local"][k] != outs["ray"][k]]
+    assert not differ
+
+
+# ------------------------------------------------------------------- refusals
+def test_an_output_locked_by_another_run_is_refused(session, tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        out = tmp_path / "proc"
+        out.mkdir()
+        (out / LOCK_FILE).write_text(json.dumps({"pid": holder.pid, "command": "process", "since": time.time()}))
+        with pytest.raises(ConfigError, match=f"locked by another run \\(pid {holder.pid}"):
+            sync.align_session(session, out / "aligned", workers=2, progress=False)
+        assert not (out / "aligned" / "pipetting_0000").exists()
+        with pytest.raises(ConfigError, match=f"pid {holder.pid}"):
+            map_episodes(kill_worker, _jobs(tmp_path / "k", {}), 2, "t", progress=False, outputs=[out])
+    finally:
+        holder.kill()
+        holder.wait()
+    # a lock left by a dead run, or held by this very process, does not stop it
+    assert len(sync.align_session(session, out / "aligned", workers=2, progress=False)["episodes"]) == 2
+
+
+def test_a_worker_that_cannot_see_an_input_names_its_node_and_the_path(session, tmp_path, monkeypatch):
+    with pytest.raises(DataLocalityError, match=f"node {socket.gethostname()}: input .*missing"):
+        parallel.check_visible([str(tmp_path / "missing")])
+    sess = load_session(session)
+    bag = str(sess.episode_dir(sess.episodes[1]).resolve())
+    monkeypatch.setattr(parallel, "_worker_sees", lambda p: p != bag)  # forked workers inherit it
+    with pytest.raises(DataLocalityError, match=f"node {socket.gethostname()}: input {bag} not found"):
+        sync.align_session(session, tmp_path / "aligned", workers=2, progress=False)
+
+
+def test_cli_ray_without_ray_names_the_install_command(session, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    code = main(["align", str(session), "--out", str(tmp_path / "a"), "--backend", "ray"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "pip install -r requirements-ray.txt" in err[0]
+
+
+@needs_ray
+def test_cli_unreachable_cluster_is_one_line_naming_the_address(session, tmp_path, capsys):
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    addr = f"127.0.0.1:{port}"
+    code = main(["process", str(session), "--out", str(tmp_path / "p"), "--backend", "ray", "--ray-address", addr])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and f"cannot reach the Ray cluster at {addr}" in err[0]
