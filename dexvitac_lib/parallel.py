@@ -117,6 +117,8 @@ def executor_from_args(args) -> None:
     if hasattr(args, "backend") and hasattr(args, "workers"):
         args.workers = Executor(backend=args.backend, workers=args.workers if args.workers is not None else 2,
                                 address=args.ray_address, retries=args.retries)
+        if args.ray_address is not None:  # before any stage starts: one line, not a half-run
+            _check_reachable(args.ray_address)
 
 
 # ----------------------------------------------------------------- checks ----

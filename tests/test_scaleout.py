@@ -49,14 +49,15 @@ def ray_cluster():
     ray.shutdown()
 
 
-def tree(folder: Path) -> dict[str, bytes]:
-    """Every file's bytes; a stage marker by its stage and summary (its fingerprint hashes
-    the input files' mtimes, which differ between any two runs)."""
+def tree(folder: Path, root: Path) -> dict[str, bytes]:
+    """Every file's bytes, the run's own folder ``root`` written as <OUT>; a stage marker by
+    its stage and summary (its fingerprint hashes the input files' mtimes, which differ
+    between any two runs)."""
     out = {}
     for p in sorted(folder.rglob("*")):
         if not p.is_file() or p.name == "_COMPLETE.json":  # the export's completion stamp holds its time
             continue
-        data = p.read_bytes()
+        data = p.read_bytes().replace(str(root).encode(), b"<OUT>")
         if p.name == pipeline.MARKER_FILE:
             doc = json.loads(data)
             data = json.dumps([doc["stage"], doc["summary"]], sort_keys=True).encode()
@@ -120,8 +121,8 @@ def test_a_worker_killed_mid_episode_in_a_stage_is_rerun_or_recorded(session, tm
     again = sync.align_session(session, tmp_path / "killed" / "aligned", workers=2, progress=False)
     assert (tmp_path / "killed" / "killed-pipetting_0000").exists()  # it was killed, and rerun
     assert again["training_episodes"] == clean["training_episodes"]
-    assert tree(tmp_path / "killed" / "aligned") == {k: v.replace(b"/clean/", b"/killed/")
-                                                     for k, v in tree(tmp_path / "clean" / "aligned").items()}
+    assert tree(tmp_path / "killed" / "aligned", tmp_path / "killed") == tree(tmp_path / "clean" / "aligned",
+                                                                             tmp_path / "clean")
     monkeypatch.setenv("KILL_ALWAYS", "1")
     lost = sync.align_session(session, tmp_path / "lost" / "aligned", workers=2, progress=False)
     assert list(lost["failed"]) == ["pipetting_0000"]
@@ -146,7 +147,7 @@ def test_process_gives_the_same_outputs_on_both_backends(session, tmp_path, ray_
     for name, ex in (("local", Executor(workers=2)), ("ray", ray_cluster)):
         res = pipeline.process(session, tmp_path / name, progress=False, config=pipeline.ProcessConfig(workers=ex))
         assert res["episodes"] == 2 and res["stages"] == dict.fromkeys(pipeline.STAGES, "ran")
-        outs[name] = tree(tmp_path / name)
+        outs[name] = tree(tmp_path / name, tmp_path / name)
     assert outs["local"].keys() == outs["ray"].keys()
     differ = [k for k in outs["local"] if outs["local"][k] != outs["ray"][k]]
     assert not differ
