@@ -440,3 +440,61 @@ def map_episodes(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: "int | 
             results.append(res)
             bar.update()
     return results
+
+
+# ----------------------------------------------------------------- cost model ----
+@dataclass(frozen=True)
+class ClusterModel:
+    """The assumptions of :func:`predict_wall_s`.
+
+    Attributes:
+        nodes: machines; cores_per_node: one job per core.
+        fs_bandwidth_Bps: aggregate bandwidth of the shared file system, bytes/s (every
+            episode's bytes go through it: it is shared by all nodes).
+        start_s: cluster start and the workers' first imports, s.
+        dispatch_s: the driver's time per task (submitting it and taking its report
+            back), s; the driver does this serially, so it bounds the task rate.
+        task_overhead_s: each task's own overhead on its worker (scheduling, argument and
+            report transfer), s.
+    """
+
+    nodes: int
+    cores_per_node: int = 32
+    fs_bandwidth_Bps: float = 1e9
+    start_s: float = 30.0
+    dispatch_s: float = 1e-3
+    task_overhead_s: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.nodes < 1 or self.cores_per_node < 1 or self.fs_bandwidth_Bps <= 0:
+            raise ConfigError(f"ClusterModel: nodes and cores_per_node >= 1, bandwidth > 0; got {self}")
+
+
+def predict_wall_s(episodes: int, stage_s: Sequence[float], bytes_per_episode: float,
+                   cluster: ClusterModel) -> dict[str, Any]:
+    """Predicted wall time of per-episode stages over ``episodes`` on ``cluster``.
+
+    Each stage is a barrier (``process`` runs align on every episode, then denoise, ...):
+    a stage takes ``ceil(episodes / slots)`` waves of its per-episode time plus the task
+    overhead, with ``slots = nodes * cores_per_node``. Two other limits may dominate: the
+    shared file system moves ``episodes * bytes_per_episode`` at ``fs_bandwidth_Bps``, and
+    the driver handles one task per ``dispatch_s``. The three overlap, so the wall time is
+    the start plus the largest of them.
+
+    Args:
+        episodes: how many; stage_s: per stage, the measured seconds of one episode on one
+            core; bytes_per_episode: bytes read and written per episode over all stages.
+    Returns:
+        {"wall_s", "compute_s", "io_s", "dispatch_s", "bound" (which limit dominates), "slots"}.
+    """
+    if episodes < 0 or not stage_s or any(s < 0 for s in stage_s) or bytes_per_episode < 0:
+        raise ConfigError("predict_wall_s: episodes >= 0, at least one stage, times and bytes >= 0")
+    slots = cluster.nodes * cluster.cores_per_node
+    waves = -(-episodes // slots)
+    compute = sum(waves * (s + cluster.task_overhead_s) for s in stage_s)
+    io = episodes * bytes_per_episode / cluster.fs_bandwidth_Bps
+    dispatch = episodes * len(stage_s) * cluster.dispatch_s
+    limits = {"compute": compute, "io": io, "dispatch": dispatch}
+    bound = max(limits, key=limits.get)
+    return {"wall_s": cluster.start_s + limits[bound], "compute_s": compute, "io_s": io, "dispatch_s": dispatch,
+            "bound": bound, "slots": slots}

@@ -21,7 +21,7 @@ from dexvitac_lib.io.session import load_session
 from dexvitac_lib.parallel import DataLocalityError, Executor, WorkerLost, map_episodes
 from dexvitac_lib.process import sync
 from dexvitac_lib.safety import LOCK_FILE
-from dexvitac_lib.testing.worker_faults import kill_worker, lost_record
+from dexvitac_lib.testing.workloads import kill_worker, lost_record
 
 try:
     import ray  # noqa: F401
@@ -198,3 +198,22 @@ def test_cli_unreachable_cluster_is_one_line_naming_the_address(session, tmp_pat
     code = main(["process", str(session), "--out", str(tmp_path / "p"), "--backend", "ray", "--ray-address", addr])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and f"cannot reach the Ray cluster at {addr}" in err[0]
+
+
+# ------------------------------------------------------------------- the cost model
+def test_cost_model_waves_bandwidth_and_dispatch():
+    from dexvitac_lib.parallel import ClusterModel, predict_wall_s
+
+    c = ClusterModel(nodes=2, cores_per_node=4, fs_bandwidth_Bps=1e6, start_s=10.0, dispatch_s=0.0, task_overhead_s=0.5)
+    # 20 episodes on 8 slots: 3 waves of (2 + 0.5) s and 3 waves of (1 + 0.5) s
+    p = predict_wall_s(20, [2.0, 1.0], 1e4, c)
+    assert p["slots"] == 8 and p["compute_s"] == pytest.approx(12.0) and p["io_s"] == pytest.approx(0.2)
+    assert p["bound"] == "compute" and p["wall_s"] == pytest.approx(22.0)
+    # the same work with 10 MB per episode: the shared file system dominates
+    io = predict_wall_s(20, [2.0, 1.0], 1e7, c)
+    assert io["bound"] == "io" and io["wall_s"] == pytest.approx(10.0 + 200.0)
+    # more nodes only help until the driver's serial dispatch is the limit
+    d = predict_wall_s(10_000, [2.0], 0.0, ClusterModel(nodes=1000, dispatch_s=1e-2, start_s=0.0))
+    assert d["bound"] == "dispatch" and d["wall_s"] == pytest.approx(100.0)
+    with pytest.raises(ConfigError):
+        predict_wall_s(10, [], 0.0, c)

@@ -1,5 +1,6 @@
-"""Jobs that kill their own worker process, to test the executor's retries (tests and
-benchmarks only). They are module-level so every backend's workers can import them.
+"""Workloads for the executor's tests and benchmarks: jobs that kill their own worker
+(retries) and an empty job (per-task overhead). They live in the package so that every
+backend's workers can import them.
 """
 from __future__ import annotations
 
@@ -30,3 +31,4 @@ def lost_record(job: tuple[str, int, int], reason: str) -> dict[str, object]:
 def no_op(job: int) -> int:
     """An empty task (the executor's per-task overhead)."""
     return job
+
