@@ -217,3 +217,26 @@ def test_cost_model_waves_bandwidth_and_dispatch():
     assert d["bound"] == "dispatch" and d["wall_s"] == pytest.approx(100.0)
     with pytest.raises(ConfigError):
         predict_wall_s(10, [], 0.0, c)
+
+
+# ------------------------------------------------------------------- collect and evaluate on Ray
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@needs_ray
+def test_collect_and_evaluate_on_ray_equal_the_local_pool(tmp_path, ray_cluster):
+    from dexvitac_lib.eval.evaluate import Job, PolicySource, run_jobs
+    from dexvitac_lib.eval.rollout import RolloutConfig, Trial
+    from dexvitac_lib.sim.collect import collect_session
+
+    kw = dict(camera=False, duration_s=0.3, progress=False)
+    collect_session("pipetting", 2, 4, tmp_path / "local", workers=2, **kw)
+    collect_session("pipetting", 2, 4, tmp_path / "ray", workers=ray_cluster, **kw)
+    assert _files(tmp_path / "local") == _files(tmp_path / "ray")
+    jobs = [Job(PolicySource("hold"), Trial(i, "erasing", 31 + i), RolloutConfig(max_duration_s=0.3)) for i in range(2)]
+    local, on_ray = (run_jobs(jobs, ex, progress=False) for ex in (Executor(workers=2), ray_cluster))
+    drop = ("wall_s", "policy_s")
+    assert [r["status"] for r in on_ray] == ["ok", "ok"]
+    assert [{k: v for k, v in r.items() if k not in drop} for r in local] == \
+        [{k: v for k, v in r.items() if k not in drop} for r in on_ray]

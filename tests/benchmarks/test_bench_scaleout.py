@@ -9,7 +9,9 @@ In one run, for each executor (local pool of 1 and 2, Ray cluster of 1 and 2 CPU
 - ``evaluate``: ``ROLLOUTS`` short closed-loop rollouts (``ROLLOUT_S`` simulated seconds,
   80 px camera) of a tiny untrained ACT policy, as rollouts/hour;
 - per-task overhead: ``NOOPS`` empty jobs, wall time per job.
-A Ray cluster's start (``ray.init`` plus its first worker processes) is timed apart. The
+A Ray cluster's start (``ray.init`` plus its first worker processes) is timed apart, and
+before the timed runs each executor processes 2 other episodes and runs one short rollout
+per worker untimed (its workers import the stages' modules once). The
 figures feed the cost model (``parallel.predict_wall_s``, README "Scaling out"); the
 outputs of every executor are checked to be the same.
 """
@@ -41,13 +43,13 @@ def tiny_act(trial):
     return _TinyACT()
 
 
-def _subsession(dst: Path) -> Path:
-    """The first ``EPISODES`` of data/sample, tasks taking turns, copied (the index refuses links)."""
+def _subsession(dst: Path, n: int) -> Path:
+    """The first ``n`` episodes of data/sample, tasks taking turns, copied (the index refuses links)."""
     doc = json.loads((SAMPLE / "session.json").read_text())
     by_task: dict[str, list] = {}
     for e in doc["episodes"]:
         by_task.setdefault(e["task"], []).append(e)
-    turns = [e for group in zip(*by_task.values()) for e in group][:EPISODES]
+    turns = [e for group in zip(*by_task.values()) for e in group][:n]
     dst.mkdir(parents=True)
     for e in turns:
         shutil.copytree(SAMPLE / e["path"], dst / e["path"])
@@ -76,19 +78,19 @@ def _process(session: Path, out: Path, ex) -> dict[str, float]:
             "retarget": t["retarget"] - t["denoise"], "total": t["retarget"] - t["start"]}
 
 
-def _evaluate(ex) -> tuple[float, list]:
+def _evaluate(ex, n: int = ROLLOUTS, sim_s: float = ROLLOUT_S) -> tuple[float, list]:
     from dexvitac_lib.eval.evaluate import Job, PolicySource, run_jobs
     from dexvitac_lib.eval.rollout import RolloutConfig, Trial
     from dexvitac_lib.sim.tasks import TASKS
     from test_bench_eval import CAMERA
 
     source = PolicySource(f"{__name__}:tiny_act")
-    rc = RolloutConfig(camera_size=CAMERA, max_duration_s=ROLLOUT_S)
-    jobs = [Job(source, Trial(i, t, 2_000_000 + i), rc) for i, t in zip(range(ROLLOUTS), list(TASKS) * ROLLOUTS)]
+    rc = RolloutConfig(camera_size=CAMERA, max_duration_s=sim_s)
+    jobs = [Job(source, Trial(i, t, 2_000_000 + i), rc) for i, t in zip(range(n), list(TASKS) * n)]
     t0 = time.perf_counter()
     recs = run_jobs(jobs, ex, progress=False)
     wall = time.perf_counter() - t0
-    assert [r["status"] for r in recs] == ["ok"] * ROLLOUTS, [r.get("error") for r in recs]
+    assert [r["status"] for r in recs] == ["ok"] * n, [r.get("error") for r in recs]
     return wall, [(r["seed"], r["steps"], r["success"]) for r in recs]
 
 
@@ -114,7 +116,8 @@ def test_scaleout_local_pool_vs_ray(tmp_path, monkeypatch, capsys):
     here = str(Path(__file__).parent)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p))
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    session = _subsession(tmp_path / "session")
+    session = _subsession(tmp_path / "session", EPISODES)
+    warm = _subsession(tmp_path / "warm", 2)
     rows, outputs, rollouts = [], {}, {}
     for backend in ("local", "ray"):
         for workers in (1, 2):
@@ -130,6 +133,9 @@ def test_scaleout_local_pool_vs_ray(tmp_path, monkeypatch, capsys):
                 parallel.map_episodes(parallel.check_visible, [()] * workers, ex, "warm-up", progress=False)
                 start = time.perf_counter() - t0
             out = tmp_path / name.replace(" ", "_")
+            # untimed: every worker imports the stages' and the evaluator's modules once
+            _process(warm, tmp_path / f"warm_{out.name}", ex)
+            _evaluate(ex, n=workers, sim_s=0.2)
             proc = _process(session, out, ex)
             ev_wall, rollouts[name] = _evaluate(ex)
             noop = _noops(ex)
