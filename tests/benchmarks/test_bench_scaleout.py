@@ -3,7 +3,8 @@
 Run: ``nice -n 10 pytest tests/benchmarks/test_bench_scaleout.py -m benchmarks -s``
 (needs ``pip install -r requirements-ray.txt``; skipped without Ray).
 
-In one run, for each executor (local pool of 1 and 2, Ray cluster of 1 and 2 CPUs):
+In one run, for each executor (local pool of 1 and 2 processes; a local Ray cluster of 2 CPUs
+with 1 and 2 tasks in flight, i.e. 1 and 2 Ray workers busy):
 - ``process``: align + denoise + retarget of ``EPISODES`` episodes of data/sample (one
   per task first), as episodes/hour;
 - ``evaluate``: ``ROLLOUTS`` short closed-loop rollouts (``ROLLOUT_S`` simulated seconds,
@@ -103,6 +104,32 @@ def _noops(ex) -> float:
     return (time.perf_counter() - t0) / NOOPS
 
 
+CORES_PER_NODE = 32  # a common dual-socket CPU node
+FS_BANDWIDTH_BPS = 1e9  # aggregate shared file system bandwidth: one NFS server on 10 GbE (~1.2 GB/s line rate)
+READS_PER_EPISODE = 3  # align reads the bag, denoise its tactile, retarget its glove and pose: at most 3x its bytes
+
+
+def predictions(figures: dict) -> list[dict]:
+    """The cost model (``parallel.predict_wall_s``) from this benchmark's printed ``json`` figures:
+    per-stage seconds of one episode on one core (local x1), the bytes an episode moves, Ray's
+    start, its per-task time with 1 in flight (each task's overhead) and with 2 (the driver's
+    time per task)."""
+    from dexvitac_lib.parallel import ClusterModel, predict_wall_s
+
+    rows = {r["executor"]: r for r in figures["rows"]}
+    n = figures["episodes"]
+    stage_s = [rows["local x1"][f"{s}_s"] / n for s in ("align", "denoise", "retarget")]
+    moved = READS_PER_EPISODE * figures["in_bytes_per_episode"] + figures["out_bytes_per_episode"]
+    out = []
+    for episodes in (2_400, 100_000):
+        for nodes in (8, 64):
+            c = ClusterModel(nodes=nodes, cores_per_node=CORES_PER_NODE, fs_bandwidth_Bps=FS_BANDWIDTH_BPS,
+                             start_s=rows["ray x1"]["start_s"], dispatch_s=rows["ray x2"]["task_overhead_ms"] / 1e3,
+                             task_overhead_s=rows["ray x1"]["task_overhead_ms"] / 1e3)
+            out.append({"episodes": episodes, "nodes": nodes, **predict_wall_s(episodes, stage_s, moved, c)})
+    return out
+
+
 def _outputs(out: Path) -> dict[str, bytes]:
     return {p.relative_to(out).as_posix(): p.read_bytes().replace(str(out).encode(), b"<OUT>")
             for p in sorted(out.rglob("*")) if p.is_file()}
@@ -124,13 +151,11 @@ def test_scaleout_local_pool_vs_ray(tmp_path, monkeypatch, capsys):
             name = f"{backend} x{workers}"
             ex = Executor(backend=backend, workers=workers, retries=1)
             start = 0.0
-            if backend == "ray":
-                if ray.is_initialized():
-                    ray.shutdown()
-                parallel._RAY_CONNECTED[0] = None
-                t0 = time.perf_counter()
-                parallel.ray_connect(ex)
-                parallel.map_episodes(parallel.check_visible, [()] * workers, ex, "warm-up", progress=False)
+            if backend == "ray" and not ray.is_initialized():  # one cluster of 2 CPUs (restarting Ray
+                t0 = time.perf_counter()                        # in one process crashed it once here)
+                parallel.ray_connect(Executor(backend="ray", workers=2))
+                parallel.map_episodes(parallel.check_visible, [()] * 2, Executor(backend="ray", workers=2), "warm-up",
+                                      progress=False)
                 start = time.perf_counter() - t0
             out = tmp_path / name.replace(" ", "_")
             # untimed: every worker imports the stages' and the evaluator's modules once
@@ -164,5 +189,11 @@ def test_scaleout_local_pool_vs_ray(tmp_path, monkeypatch, capsys):
         print(f"per episode (local x1): {base['total_s'] / EPISODES:.2f} s; input {in_bytes / 1e6:.2f} MB, "
               f"outputs {out_bytes / 1e6:.2f} MB; per rollout {base['eval_s'] / ROLLOUTS:.2f} s")
         print("outputs identical across executors: yes")
-        print("json " + json.dumps({"rows": rows, "episodes": EPISODES, "in_bytes_per_episode": in_bytes,
-                                     "out_bytes_per_episode": out_bytes}, sort_keys=True))
+        figures = {"rows": rows, "episodes": EPISODES, "in_bytes_per_episode": in_bytes,
+                   "out_bytes_per_episode": out_bytes}
+        print("json " + json.dumps(figures, sort_keys=True))
+        print(f"predicted wall time ({CORES_PER_NODE} cores/node, shared FS {FS_BANDWIDTH_BPS / 1e9:.0f} GB/s):")
+        for p in predictions(figures):
+            print(f"  {p['episodes']:>7,d} episodes on {p['nodes']:>2d} nodes: {p['wall_s'] / 60:7.1f} min "
+                  f"(compute {p['compute_s']:.0f} s, I/O {p['io_s']:.0f} s, dispatch {p['dispatch_s']:.0f} s; "
+                  f"{p['bound']}-bound)")
