@@ -378,8 +378,9 @@ def _ray(fn, jobs, paths, ex: Executor, lost) -> Iterator[tuple[int, Any]]:
                 continue
             except rex.RayTaskError as exc:  # the task could not even start: the worker lacks the package
                 first = next((ln for ln in str(exc).splitlines() if "Error" in ln), str(exc).splitlines()[0])
-                raise DexViTacError(f"a Ray worker could not run {getattr(fn, '__qualname__', fn)} ({first.strip()}); "
-                                    "install this package on every node (pip install -e .)") from None
+                node = f" on node {exc.ip}" if getattr(exc, "ip", None) else ""
+                raise DexViTacError(f"a Ray worker{node} could not run {getattr(fn, '__qualname__', fn)} "
+                                    f"({first.strip()}); install this package on every node (pip install -e .)") from None
             if kind == "err":
                 raise payload
             yield i, payload

@@ -8,6 +8,7 @@ import os
 import socket
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -240,3 +241,28 @@ def test_collect_and_evaluate_on_ray_equal_the_local_pool(tmp_path, ray_cluster)
     assert [r["status"] for r in on_ray] == ["ok", "ok"]
     assert [{k: v for k, v in r.items() if k not in drop} for r in local] == \
         [{k: v for k, v in r.items() if k not in drop} for r in on_ray]
+
+
+@needs_ray
+def test_a_ray_worker_without_the_package_is_refused_clearly(tmp_path):
+    """A cluster whose workers cannot import dexvitac_lib (their PYTHONPATH points elsewhere)."""
+    script = tmp_path / "run.py"
+    script.write_text(textwrap.dedent(f"""
+        import logging, sys
+        sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+        import ray
+        from dexvitac_lib.parallel import Executor, map_episodes
+        from dexvitac_lib.testing.workloads import no_op
+        ray.init(num_cpus=1, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
+                 runtime_env={{"env_vars": {{"PYTHONPATH": {str(tmp_path / "elsewhere")!r}}}}})
+        from dexvitac_lib.__main__ import DexViTacError
+        try:
+            map_episodes(no_op, [1, 2], Executor(backend="ray", workers=1), "x", progress=False)
+        except DexViTacError as exc:
+            print("REFUSED", exc)
+    """))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, cwd=tmp_path,
+                         timeout=600)
+    line = next((ln for ln in res.stdout.splitlines() if ln.startswith("REFUSED")), res.stdout + res.stderr[-2000:])
+    assert "No module named 'dexvitac_lib'" in line and "install this package on every node" in line
