@@ -55,7 +55,7 @@ from typing import Any, TypedDict
 import numpy as np
 
 from dexvitac_lib.errors import ConfigError, RecordingError
-from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.parallel import Executor, map_episodes
 from dexvitac_lib.reports import StageReport
 from dexvitac_lib.safety import check_disjoint
 from dexvitac_lib.io.streams import NEWTONS_PER_COUNT, TACTILE_FRAME_HZ, TACTILE_SHAPE
@@ -466,7 +466,8 @@ class DenoiseSummary(TypedDict):
 
 
 def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: DenoiseConfig | None = None,
-                    variant: str = "dynamic", workers: int = 2, progress: bool = True) -> StageReport[DenoiseSummary]:
+                    variant: str = "dynamic", workers: int | Executor = 2,
+                    progress: bool = True) -> StageReport[DenoiseSummary]:
     """Denoise every ``aligned_root/<episode_id>/`` into ``out_root/<episode_id>/``.
 
     Returns the stage's :class:`~dexvitac_lib.reports.StageReport` (``details``: the
@@ -477,7 +478,8 @@ def denoise_aligned(aligned_root: str | Path, out_root: str | Path, config: Deno
     check_disjoint([root], out, input_what="aligned folder")  # never write into what is read
     dirs = sorted(p.parent for p in root.glob("*/aligned.parquet"))
     jobs = [(d.name, str(d), str(out / d.name), config, variant) for d in dirs]
-    results = map_episodes(_job, jobs, workers, "denoise", progress)
+    results = map_episodes(_job, jobs, workers, "denoise", progress, inputs=lambda j: [j[1]], outputs=[out],
+                           lost=lambda j, why: {"episode_id": j[0], "status": "error", "error": why})
     report = StageReport("denoise", done=[r["episode_id"] for r in results if r["status"] == "denoised"],
                          failed={r["episode_id"]: r["error"] for r in results if r["status"] == "error"},
                          summary=DenoiseSummary(variant=variant), details=results)

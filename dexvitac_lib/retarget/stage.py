@@ -55,7 +55,7 @@ from dexvitac_lib.io import features
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.io.features import EE_COLUMNS
 from dexvitac_lib.io.streams import FINGERS
-from dexvitac_lib.parallel import map_episodes
+from dexvitac_lib.parallel import Executor, map_episodes
 from dexvitac_lib.process.sync import SESSION_REPORT_FILE, read_session_report
 from dexvitac_lib.reports import StageReport
 from dexvitac_lib.bodies.arm_ik import ArmIK
@@ -514,7 +514,7 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
                      out_dir: str | Path | None = None, progress: bool = True, *,
                      calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
                      glove_calibrations: dict[str, GloveCalibration] | None = None,
-                     config: RetargetConfig = RetargetConfig(), workers: int = 1,
+                     config: RetargetConfig = RetargetConfig(), workers: int | Executor = 1,
                      denoised_root: str | Path | None = None) -> StageReport[RetargetSummary]:
     """Retarget every aligned episode of a session into ``out_dir/<episode_id>/``.
 
@@ -526,7 +526,7 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         calibration: one calibration for every episode (file or object), a provider asked per
             episode, or None (home).
         glove_calibrations: operator name -> glove calibration (others nominal).
-        workers: episodes in parallel (processes; 1 = here).
+        workers: episodes in parallel (processes; 1 = here) or an Executor.
         denoised_root: the denoise stage's output root (``<episode_id>/denoised.npz``) for
             contact-aware F_R (episodes without one: plain F_R); None = plain everywhere.
     Returns:
@@ -565,7 +565,9 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         else:
             results.append({"episode_id": rec.episode_id, "task": rec.task, "status": "missing",
                             "reason": "not aligned"})
-    results += map_episodes(_episode_job, jobs, workers, f"retarget ({robot})", progress)
+    results += map_episodes(_episode_job, jobs, workers, f"retarget ({robot})", progress, inputs=lambda j: j[2:4],
+                            outputs=[out], lost=lambda j, why: {"episode_id": j[0], "task": j[1], "status": "error",
+                                                                "reason": why})
     done = [r for r in results if r["status"] == "retargeted"]
     report = StageReport(
         "retarget", done=[r["episode_id"] for r in done],
@@ -578,8 +580,9 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
     return report
 
 
-def retarget_aligned(aligned_root: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6", workers: int = 1,
-                     progress: bool = True, session_dir: str | Path | None = None, **kw: Any) -> StageReport[RetargetSummary]:
+def retarget_aligned(aligned_root: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6",
+                     workers: int | Executor = 1, progress: bool = True, session_dir: str | Path | None = None,
+                     **kw: Any) -> StageReport[RetargetSummary]:
     """:func:`retarget_session` with the argument order of the other stages' ``*_aligned``
     entry points (the session found from the aligned root's report)."""
     return retarget_session(aligned_root, session_dir, robot, out_dir, progress, workers=workers, **kw)
