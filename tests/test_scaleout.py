@@ -121,14 +121,14 @@ def test_a_worker_killed_mid_episode_in_a_stage_is_rerun_or_recorded(session, tm
     monkeypatch.setattr(sync, "align_episode_dir", _kill_once_then_align)  # the forked workers inherit it
     again = sync.align_session(session, tmp_path / "killed" / "aligned", workers=2, progress=False)
     assert (tmp_path / "killed" / "killed-pipetting_0000").exists()  # it was killed, and rerun
-    assert again["training_episodes"] == clean["training_episodes"]
+    assert again.done == clean.done
     assert tree(tmp_path / "killed" / "aligned", tmp_path / "killed") == tree(tmp_path / "clean" / "aligned",
                                                                              tmp_path / "clean")
     monkeypatch.setenv("KILL_ALWAYS", "1")
     lost = sync.align_session(session, tmp_path / "lost" / "aligned", workers=2, progress=False)
-    assert list(lost["failed"]) == ["pipetting_0000"]
-    assert "killed by SIGKILL" in lost["failed"]["pipetting_0000"][0]
-    assert lost["training_episodes"] == ["pipetting_0001"]  # the rest of the session completed
+    assert list(lost.failed) == ["pipetting_0000"]
+    assert "killed by SIGKILL" in lost.failed["pipetting_0000"]
+    assert lost.done == ["pipetting_0001"]  # the rest of the session completed
 
 
 @needs_ray
@@ -170,7 +170,7 @@ def test_an_output_locked_by_another_run_is_refused(session, tmp_path):
         holder.kill()
         holder.wait()
     # a lock left by a dead run, or held by this very process, does not stop it
-    assert len(sync.align_session(session, out / "aligned", workers=2, progress=False)["episodes"]) == 2
+    assert len(sync.align_session(session, out / "aligned", workers=2, progress=False).details) == 2
 
 
 def test_a_worker_that_cannot_see_an_input_names_its_node_and_the_path(session, tmp_path, monkeypatch):

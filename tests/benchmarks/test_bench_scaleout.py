@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -49,12 +48,10 @@ def _subsession(dst: Path, n: int) -> Path:
     doc = json.loads((SAMPLE / "session.json").read_text())
     by_task: dict[str, list] = {}
     for e in doc["episodes"]:
-        by_task.setdefault(e["task"], []).append(e)
-    turns = [e for group in zip(*by_task.values()) for e in group][:n]
-    dst.mkdir(parents=True)
-    for e in turns:
-        shutil.copytree(SAMPLE / e["path"], dst / e["path"])
-    (dst / "session.json").write_text(json.dumps({**doc, "episodes": turns}, indent=2))
+        by_task.setdefault(e["task"], []).append(e["episode_id"])
+    from dexvitac_lib.io.session import subset_session
+
+    subset_session(SAMPLE, dst, [e for group in zip(*by_task.values()) for e in group][:n])
     return dst
 
 
