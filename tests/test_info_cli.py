@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from dexvitac_lib.__main__ import main
+from dexvitac_lib.parallel import Executor
 from dexvitac_lib.io.bag import EpisodeWriter
 from dexvitac_lib.testing.synthetic_source import SyntheticSource
 from dexvitac_lib.io.info import format_summary, summarize
@@ -100,10 +101,10 @@ def test_cli_collect_uses_the_simulated_rig_unless_synthetic(tmp_path, monkeypat
 
     monkeypatch.setattr(cli, "_sim_collect", lambda: fake_collect_session)
     assert main(["collect", "--task", "erasing", "--episodes", "1", "--seed", "5", "--out", str(tmp_path / "sim"), "--duration", "3"]) == 0
-    assert calls == [("erasing", 1, 5, tmp_path / "sim", {"duration_s": 3.0, "camera": True, "workers": 1})]
+    assert calls == [("erasing", 1, 5, tmp_path / "sim", {"duration_s": 3.0, "camera": True, "workers": Executor(workers=1)})]
     assert main(["collect", "--task", "all", "--episodes", "1", "--out", str(tmp_path / "sim2"), "--no-camera",
                  "--camera-size", "96", "80", "--operators", "ann", "bob"]) == 0
-    assert calls[-1] == ("all", 1, 0, tmp_path / "sim2", {"camera": False, "camera_size": (96, 80), "operators": ("ann", "bob"), "workers": 1})
+    assert calls[-1] == ("all", 1, 0, tmp_path / "sim2", {"camera": False, "camera_size": (96, 80), "operators": ("ann", "bob"), "workers": Executor(workers=1)})
     calls.pop()
     assert main(["collect", "--task", "erasing", "--episodes", "1", "--out", str(tmp_path / "syn"), "--synthetic", "--duration", "0.2"]) == 0
     assert len(calls) == 1  # --synthetic never calls the simulated rig
