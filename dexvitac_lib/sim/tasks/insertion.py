@@ -2,9 +2,19 @@
 it into a tight holder.
 
 Scene: a marker (cylinder, 14 mm x 110 mm, 15 g) lying across two rack blocks, a round
-holder tube (23 mm inside, 40 mm deep) on the table. Hidden per episode: the marker's
-position along and across the rack and its yaw, so where the fingers hold it (the in-hand
-pose after turning it upright) differs every time.
+holder tube (23 mm inside, 40 mm deep) on the table. Seen per episode: the marker's
+position along and across the rack and its yaw. Hidden per episode (``invisible``): how
+deep the marker sits between the fingers, ``grasp_depth_m``: the person reaches down
+around the marker under their own hand, which covers it, so where along the fingers it
+ends up is felt, not seen. It places no object (the start view does not change with
+it; the start pose is planned from what the person sees), and after the marker is turned upright it is where the marker stands
+horizontally relative to the hand, i.e. where its tip will meet the holder.
+
+Touch: the load centroid along the 16 taxel columns of the thumb and index pads (the
+LongLin-96's long axis runs along the finger) gives where the marker's axis lies in the
+hand; the person shifts the hand so the tip comes down over the hole. Blind: the marker is
+assumed to sit where it sits at the prior mean depth. Over the holder the upright marker
+is under the hand, so its tip is not servoed by sight.
 
 Success = at the end the marker has been inserted for at least ``SETTLE_S``: its axis
 within ``MAX_TILT_DEG`` of vertical, its lower end inside the tube's opening and at least
@@ -21,16 +31,28 @@ import pybullet as p
 from dexvitac_lib.bodies.human_hand import HandParams
 from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, make_compound, min_jerk, pinch_prediction, quat_from_euler, quat_to_matrix)
 
+# a slim permanent marker: 14 mm barrel, 110 mm long, 15 g (plastic barrel and felt
+# tip with ink; such markers weigh 10-20 g)
 MARKER_RADIUS_M = 0.007
 MARKER_LENGTH_M = 0.11
 MARKER_MASS_KG = 0.015
 RACK_HEIGHT_M = 0.04
 HOLE_HALF_M = 0.0115
+"""Radius of the holder's hole: 23 mm across, 4.5 mm of radial clearance around the
+marker, the size of a desk pen cup's holes for markers."""
 HOLDER_DEPTH_M = 0.04
+"""Deep enough to stand a 110 mm marker upright (the success check needs 25 mm in)."""
 WALL_M = 0.006
 MIN_DEPTH_M = 0.025
 MAX_TILT_DEG = 15.0
 SETTLE_S = 0.3
+GRASP_DEPTH_RANGE_M = (-0.004, 0.004)
+"""Where the marker's axis sits along the fingers (m from the pads' centres, + towards
+the fingertips): anywhere on the middle half of the 16.7 mm pad (``PAD_SIZE_M``), as a
+reach under one's own hand places it. Further out this hand's narrow pinch (its thumb
+and index pads meet at an angle, ``PinchFamily(narrow=True)``) squeezes the marker out
+towards the fingertips or holds it on the pad's rim, and the grasp fails (measured at
++-5.5 and +-7 mm), so a person would regrasp; the range is where one grasp holds."""
 _CHECK_EVERY = 10  # steps between pose checks (the marker moves slowly)
 
 
@@ -40,9 +62,11 @@ class Insertion(Task):
     name = "insertion"
     default_duration_s = 11.5  # paper, Fig. 7
     scene_attributes = ("rack_xy", "holder_xy")
-    # hidden, (low, high) of a uniform draw: all of it in plain sight (nothing invisible
-    # here yet: this task does not need touch)
+    # hidden, (low, high) of a uniform draw: where the marker lies, in plain sight
     seen = {"marker_along_m": (-0.012, 0.012), "marker_across_m": (-0.006, 0.006), "marker_yaw_rad": (-0.35, 0.35)}
+    # the marker's axis from the pads' centres along the finger (+ towards the
+    # fingertips), m: see GRASP_DEPTH_RANGE_M
+    invisible = {"grasp_depth_m": GRASP_DEPTH_RANGE_M}
 
     def __init__(self, rng: np.random.Generator, **kw: Any):
         super().__init__(rng, **kw)
@@ -56,6 +80,8 @@ class Insertion(Task):
         self._step = 0
         self._dt = 1e-3
         self.grasp: GraspModel | None = None
+        self.hidden["grasp_depth_m"] = float(rng.uniform(*self.invisible["grasp_depth_m"]))
+        self.felt_axis: np.ndarray | None = None  # (3,) a point on the marker's axis, wrist frame, m
 
     def build_scene(self, client: int) -> None:
         h = self.hidden
@@ -133,9 +159,10 @@ class Insertion(Task):
     # ------------------------------------------------------------------ demonstrator
     def plan(self, hand) -> None:
         """The person: pinch the marker from above about its middle (where they see it),
-        lift it, turn the hand so the marker stands upright below the fingers, bring its
-        tip over the hole by sight (the marker sits differently in the hand each time),
-        lower it in and let go."""
+        reaching down around it to a depth they do not see (``grasp_depth_m``), lift it,
+        turn the hand so the marker stands upright below the fingers, bring it over the
+        hole where they feel it sits in the hand (blind: where it would sit at the mean
+        depth), lower it in and let go."""
         rng, op = self.rng, self.operator
         self.set_gripper(hand.body)
         self._pose = PinchPose(PinchFamily.for_hand(hand, ("index",), (0.006, 0.01, 0.014, 0.018, 0.024, 0.03, 0.04),
@@ -145,8 +172,12 @@ class Insertion(Task):
         self._m_axis = np.array([-math.sin(seen_yaw), math.cos(seen_yaw), 0.0])
         self._axis = np.array([math.cos(seen_yaw), math.sin(seen_yaw), 0.0])  # pinch across the marker
         self._forward = np.array([0.0, 0.0, -1.0]) + 0.3 * np.array([1.0, 0.0, 0.0])
+        along_finger = self._forward - (self._forward @ self._axis) * self._axis  # towards the fingertips
+        along_finger /= np.linalg.norm(along_finger)
         self._hold_along = rng.uniform(-0.004, 0.012)  # where along the marker the fingers close
-        self._aim = centre + self._hold_along * axis + rng.normal(0.0, op.aim_error_m, 3) * [1, 1, 0.3]
+        seen_aim = centre + self._hold_along * axis + rng.normal(0.0, op.aim_error_m, 3) * [1, 1, 0.3]
+        # the pads' centres end up grasp_depth_m short of the marker's axis along the fingers
+        self._aim = seen_aim - self.hidden["grasp_depth_m"] * along_finger
         self._grip_n = 2.0 * op.force_scale * (1.0 + rng.normal(0.0, op.force_noise))
         s_open = 2 * MARKER_RADIUS_M + 0.025 * (1 + op.aperture)
         # close fast enough to be holding it well within the grip phase (0.14 T)
@@ -158,17 +189,35 @@ class Insertion(Task):
         self._k_model = 2 * HandParams().pad_stiffness
         self._tremor = Tremor(rng, op.tremor_m)
         hole = np.r_[self.holder_xy + rng.normal(0.0, op.aim_error_m * 0.7, 2), 0.0]
-        self._hole_seen = hole[:2]
-        self._tip_bias = rng.normal(0.0, 0.0015, 2)  # how well the person sees the marker's tip
-        self._correction = np.zeros(2)
-        low = MARKER_LENGTH_M / 2 + self._hold_along  # fingers to the marker's lower end, once upright
+        low = MARKER_LENGTH_M / 2 + self._hold_along  # the marker's axis to its lower end, once upright
+        # where the marker's axis (not the pads' centre) goes: its lower end 30 mm over the
+        # rim, then 30 mm below it (the success check needs 25 mm)
         self._over = hole + [0, 0, HOLDER_DEPTH_M + low + 0.03]
         self._in = hole + [0, 0, HOLDER_DEPTH_M + low - 0.03]
-        self._home = self._aim + np.array([-0.05, 0.0, 0.12])
+        self._home = seen_aim + np.array([-0.05, 0.0, 0.12])  # the start pose does not depend on the hidden depth
         first = self._pose.command(self._home, self._axis, self._forward, s_open)
         hand.reset(pos=first.wrist_pos, quat=first.wrist_quat, q=first.joints)
         # reach, descend, grip, lift, turn+carry, lower, open, rise
         self._phases = np.cumsum([0.0, 0.18, 0.08, 0.14, 0.1, 0.2, 0.12, 0.06, 0.12]) * self.duration_s
+
+    def felt_marker_axis(self, hand) -> np.ndarray:
+        """(3,) m, wrist frame: a point on the marker's axis as the person knows it. With
+        touch: midway between the thumb's and the index's load centroids (each pad's
+        pressure map over its 8 x 16 taxel grid, placed by the pad's pose, which
+        proprioception gives; a cylinder pinched between two pads has its axis midway
+        between the two contact lines). Blind, or with a pad unloaded: midway between the
+        two pads' centres, where the marker sits at the prior mean depth."""
+        from dexvitac_lib.sim.tactile import DEFAULT_GEOMETRY, pad_pressure
+
+        points = []
+        for finger in ("thumb", "index"):
+            pos, quat = hand.pad_frame(finger)
+            load = np.zeros(1) if self.blind else pad_pressure(self.client, hand, hand.pad_link[finger])
+            total = float(load.sum())
+            xy = (load[..., None] * DEFAULT_GEOMETRY.taxel_xy).sum((0, 1)) / total if total > 0 else np.zeros(2)
+            points.append(np.asarray(pos) + quat_to_matrix(quat)[:, :2] @ xy)
+        wp, wq = hand.wrist_pose()
+        return quat_to_matrix(wq).T @ (0.5 * (points[0] + points[1]) - wp)
 
     def _turn(self, a: float) -> np.ndarray:
         """Rotation turning the marker's long end down, a = 0..1 of the turn (about the
@@ -191,14 +240,8 @@ class Insertion(Task):
                 self._in + [0, 0, 0.08]]
         where = path[k] + a * (path[k + 1] - path[k])
         turn = 0.0 if k < 4 else (a if k == 4 else 1.0)
-        if k in (5, 6) and self.grasp is not None and self.grasp.held:
-            # guided by sight: bring the marker's tip (not the fingers) over the hole
-            low, _ = self.marker_ends(self.client)
-            err = self._hole_seen - (low[:2] + self._tip_bias)
-            self._correction += err * (1e-3 / 0.25)  # integral: the hand moves, the tip follows
-            self._correction = np.clip(self._correction, -0.03, 0.03)
-        if k >= 5:
-            where = where + np.r_[self._correction, 0.0]
+        if k == 3 and self.felt_axis is None and t_s >= 0.5 * (ph[3] + ph[4]):
+            self.felt_axis = self.felt_marker_axis(hand)  # holding still, the grip settled
         sq = self._squeeze
         target = 0.0
         if k == 2:
@@ -210,5 +253,12 @@ class Insertion(Task):
         elif k >= 6 and sq.state == "squeezing":
             sq.open()
         s = sq.step(t_s, float(touch[0]), float(touch[1]), target)
+        if k >= 5 and self.felt_axis is not None:
+            # the path is the marker's axis: put the hand where that brings the marker there
+            # (the pose puts the pinch centre on ``where``; the wrist's yield along the
+            # pinch axis moves the marker too: undo it)
+            R = quat_to_matrix(self._pose.command(where, self._axis, self._forward, s,
+                                                  extra_rot=self._turn(turn)).wrist_quat)
+            where = where - R @ (self.felt_axis - self._pose.family.at(s)[1]) - sq.offset * self._axis
         where = where + sq.offset * self._axis + self._tremor(t_s)
         return self._pose.command(where, self._axis, self._forward, s, extra_rot=self._turn(turn))
