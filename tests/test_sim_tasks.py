@@ -239,6 +239,9 @@ def test_insertion_success_and_missed_hole(client):
 def test_insertion_marker_pose_varies():
     hs = [Insertion(np.random.default_rng(s)).hidden for s in range(8)]
     assert np.ptp([h["marker_yaw_rad"] for h in hs]) > 0.2
+    # how deep the marker sits between the fingers: hidden, over the pad's middle half
+    depth = [h["grasp_depth_m"] for h in hs]
+    assert np.ptp(depth) > 0.004 and all(-0.004 <= d <= 0.004 for d in depth)
 
 
 # --------------------------------------------------------------------------- fruit

@@ -37,7 +37,7 @@ def test_touch_succeeds_where_blind_fails(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["pipetting", "fruit"])
+@pytest.mark.parametrize("name", ["pipetting", "fruit", "insertion"])
 def test_invisible_quantities_do_not_show_before_contact(name):
     changed, total = pixel_change(name, 0, size=96)
     assert changed < 0.001 * total
