@@ -6,7 +6,7 @@ the invisible hidden quantities change (the seen ones for reference).
 Run ``python -m pytest tests/benchmarks/test_bench_touch_necessity.py -m benchmarks -s``;
 ``DEXVITAC_NECESSITY_SEEDS=0:20`` and ``DEXVITAC_NECESSITY_TASKS=pipetting,erasing`` pick
 what runs (default: every task, seeds 0..9; ~1-2 min of wall time per episode on a loaded
-2-core machine)."""
+2-core machine); ``DEXVITAC_NECESSITY_WORKERS=2`` runs episodes in that many processes."""
 from __future__ import annotations
 
 import os
@@ -21,7 +21,7 @@ from dexvitac_lib.sim.tasks.necessity import format_table, touch_necessity
 def test_touch_necessity_table():
     lo, hi = (int(v) for v in os.environ.get("DEXVITAC_NECESSITY_SEEDS", "0:10").split(":"))
     tasks = [t for t in os.environ.get("DEXVITAC_NECESSITY_TASKS", ",".join(TASKS)).split(",") if t]
-    rows = touch_necessity(tasks, list(range(lo, hi)))
+    rows = touch_necessity(tasks, list(range(lo, hi)), workers=int(os.environ.get("DEXVITAC_NECESSITY_WORKERS", "1")))
     for r in rows:
         for a, b in zip(r.touch, r.blind):
             print(f"\n{r.task} seed {a.seed}: touch {'ok' if a.success else 'FAIL'} ({a.reason}); "

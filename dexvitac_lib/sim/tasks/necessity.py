@@ -190,19 +190,38 @@ class NecessityRow:
         return float(np.mean([r.success for r in self.blind]))
 
 
+def _demo_job(job: tuple) -> DemoResult:
+    """One (task, seed, blind) episode (module level: it runs in a worker process)."""
+    name, seed, blind = job
+    return demo_episode(name, seed, blind=blind)
+
+
 def touch_necessity(tasks: Sequence[str], seeds: Sequence[int], *, pixel_size: int = 224,
-                    progress: bool = True) -> list[NecessityRow]:
+                    progress: bool = True, workers: int = 1) -> list[NecessityRow]:
     """Run every task's demonstrator with touch and blind on ``seeds``, and measure the
-    pixel change (on the first seed)."""
+    pixel change (on the first seed). ``workers``: episodes run at once, in that many
+    processes (each episode depends on its task, seed and mode alone: the same rows for
+    any number)."""
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm import tqdm
 
+    if int(workers) < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    jobs = [(name, int(s), blind) for name in tasks for s in seeds for blind in (False, True)]
+    pool = ProcessPoolExecutor(max_workers=int(workers)) if int(workers) > 1 and len(jobs) > 1 else None
+    try:
+        results = pool.map(_demo_job, jobs) if pool is not None else map(_demo_job, jobs)
+        done = dict(zip(jobs, tqdm(results, total=len(jobs), desc="touch necessity", unit="ep",
+                                   disable=not progress)))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     rows = []
     for name in tasks:
-        touch, blind = [], []
-        for s in tqdm(list(seeds), desc=name, unit="seed", disable=not progress):
-            touch.append(demo_episode(name, s))
-            blind.append(demo_episode(name, s, blind=True))
-        rows.append(NecessityRow(name, [int(s) for s in seeds], touch, blind,
+        rows.append(NecessityRow(name, [int(s) for s in seeds],
+                                 [done[(name, int(s), False)] for s in seeds],
+                                 [done[(name, int(s), True)] for s in seeds],
                                  pixel_change(name, seeds[0], size=pixel_size),
                                  pixel_change(name, seeds[0], which="seen", size=pixel_size)))
     return rows
