@@ -12,7 +12,7 @@ from dexvitac_lib.sim.tasks import TASKS
 from dexvitac_lib.sim.tasks.base import CAMERA_POSITION_ERROR_M, CAMERA_SIZE_ERROR_M
 from dexvitac_lib.sim.tasks.necessity import demo_episode, pixel_change
 
-NEEDS_TOUCH = {"pipetting": 0, "erasing": 0, "fruit": 0}
+NEEDS_TOUCH = {"pipetting": 0, "erasing": 0, "fruit": 0, "insertion": 0}
 """task -> a seed on which the touch demonstrator succeeds and the blind one fails."""
 
 
@@ -37,7 +37,7 @@ def test_touch_succeeds_where_blind_fails(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["pipetting", "fruit"])
+@pytest.mark.parametrize("name", ["pipetting", "fruit", "insertion"])
 def test_invisible_quantities_do_not_show_before_contact(name):
     changed, total = pixel_change(name, 0, size=96)
     assert changed < 0.001 * total
