@@ -265,7 +265,7 @@ def _local(fn, jobs, paths, ex: Executor, lost, start: str | None) -> Iterator[t
                     if attempts[i] <= ex.retries:
                         queue.appendleft(i)  # run it again first
                     else:
-                        yield i, _give_up(lost, jobs[i], f"{why}; gave up after {attempts[i]} attempts")
+                        yield i, _give_up(lost, jobs[i], f"{why}; {GAVE_UP} {attempts[i]} attempts")
                     if queue:
                         launch()
                     continue
@@ -281,6 +281,15 @@ def _local(fn, jobs, paths, ex: Executor, lost, start: str | None) -> Iterator[t
             if proc.is_alive():
                 proc.kill()
                 proc.join()
+
+
+GAVE_UP = "gave up after"  # in every lost job's reason: what a rerun must retry (:func:`is_lost`)
+
+
+def is_lost(reason: str) -> bool:
+    """True for a failure reason that says the job's worker was lost (killed, crashed), not
+    that the episode itself is bad: a rerun should try such an episode again."""
+    return GAVE_UP in reason
 
 
 def _give_up(lost, job, why: str) -> Any:
@@ -372,7 +381,7 @@ def _ray(fn, jobs, paths, ex: Executor, lost) -> Iterator[tuple[int, Any]]:
             try:
                 kind, payload = ray.get(done[0])
             except (rex.WorkerCrashedError, rex.NodeDiedError, rex.ObjectLostError, rex.OwnerDiedError) as exc:
-                yield i, _give_up(lost, jobs[i], f"Ray worker died ({exc.__class__.__name__}); gave up after "
+                yield i, _give_up(lost, jobs[i], f"Ray worker died ({exc.__class__.__name__}); {GAVE_UP} "
                                                  f"{ex.retries + 1} attempts")
                 submit()
                 continue

@@ -41,6 +41,7 @@ from dexvitac_lib.dataset.export import VideoConfig, export_lerobot, export_repo
 from dexvitac_lib.process.denoise import DenoiseConfig
 from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.process.quality import QualityConfig
+from dexvitac_lib.parallel import is_lost
 from dexvitac_lib.reports import StageReport
 from dexvitac_lib.safety import (OutputLock, check_disjoint, check_owned, claim_folder, clean_partials, json_field_is, remove_owned)
 from dexvitac_lib.process.sync import SyncConfig, read_session_report
@@ -171,11 +172,18 @@ def fingerprint(stage: str, settings: dict[str, Any], *inputs: Path) -> str:
 
 
 def is_complete(stage_dir: Path, fp: str) -> bool:
-    """True when the stage folder's marker exists and carries fingerprint ``fp``."""
+    """True when the stage folder's marker exists, carries fingerprint ``fp`` and records no
+    episode whose worker was lost (:func:`~dexvitac_lib.parallel.is_lost`): a rerun redoes a
+    stage that gave up on a killed worker, and skips one whose failures are the episodes' own."""
     marker = Path(stage_dir) / MARKER_FILE
     try:
-        return json.loads(marker.read_text()).get("fingerprint") == fp
+        if json.loads(marker.read_text()).get("fingerprint") != fp:
+            return False
     except (OSError, ValueError):
+        return False
+    try:
+        return not any(is_lost(why) for why in read_marker(stage_dir).failed.values())
+    except RecordingError:
         return False
 
 

@@ -131,6 +131,20 @@ def test_a_worker_killed_mid_episode_in_a_stage_is_rerun_or_recorded(session, tm
     assert lost.done == ["pipetting_0001"]  # the rest of the session completed
 
 
+def test_a_rerun_of_process_retries_the_episodes_whose_worker_was_lost(session, tmp_path, monkeypatch):
+    monkeypatch.setattr(sync, "align_episode_dir", _kill_once_then_align)
+    monkeypatch.setenv("KILL_ALWAYS", "1")
+    cfg = pipeline.ProcessConfig(workers=2)
+    first = pipeline.process(session, tmp_path / "p", progress=False, config=cfg)
+    assert list(first["excluded"]) == ["pipetting_0000"] and "gave up after" in first["excluded"]["pipetting_0000"]
+    monkeypatch.delenv("KILL_ALWAYS")
+    (tmp_path / "killed-pipetting_0000").touch()  # the worker is not killed any more
+    again = pipeline.process(session, tmp_path / "p", progress=False, config=cfg)
+    assert again["stages"]["align"] == "ran" and again["excluded"] == {} and again["episodes"] == 2
+    assert pipeline.process(session, tmp_path / "p", progress=False, config=cfg)["stages"] == dict.fromkeys(
+        pipeline.STAGES, "skipped")  # nothing lost any more: every stage is done
+
+
 @needs_ray
 def test_ray_retries_a_killed_worker_then_records_the_job_as_failed(tmp_path, ray_cluster):
     res = map_episodes(kill_worker, _jobs(tmp_path / "k", {1: 1, 2: 9}), ray_cluster, "t", progress=False,
