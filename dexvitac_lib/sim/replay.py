@@ -33,9 +33,21 @@ contact, position           0/4        1/3      0/5        0/4
 contact, force_target       0/4        0/3      0/5        0/4
 ==========================  =========  =======  =========  =====
 
+Insertion rows: the sample's re-recorded insertion episodes (hidden grasp depth), at
+commit 12f5ddb; "plain" there is ``RetargetConfig(contact=None)`` with nominal glove
+calibration (the JSON's ``provenance``).
+
 Failure modes: pipetting - the bulb's peak force rises from 0-0.4 N (plain) to 0.4-2.5 N
 (contact) but is held in the band for 0-0.05 s of the 0.6-0.9 s needed; erasing -
-under-covered (contact 0-88 %, plain 17-88 %); insertion - the marker tilts 60-90 deg;
+under-covered (contact 0-88 %, plain 17-88 %); insertion - the marker never reaches the
+hole in any of the 20 replays (end tilt 29-90 deg; peak pad force 0-5 N, 16 N once). In
+the three replays diagnosed (position layout: contact insertion_0000 and plain
+insertion_0000 at 1 kHz, contact insertion_0004 at 60 Hz) the grasp never engages (0
+frames held): at 3.7-4.4 s, as the human's pinch begins, the thumb's distal link strikes
+the marker (up to 334 N contact / 47 N plain) with its pad facing 125-147 deg away from
+the marker and 25-30 mm from its axis, and knocks it off the rack onto the table; no pad
+touches it (in insertion_0004 the index's intermediate link does, <= 2.4 N). Contact-aware F_R also steps the wrist by 17-18 mm and the hand
+by 18-25 deg in the one frame where the human's contact starts (plain: <= 5 mm, 2 deg);
 fruit - plain never grips (0 of 3 in the basket, pads unloaded), contact grips and crushes
 the first fruit at 5.5-11 N through the bare thumb (its distal link, in both episodes
 checked; the pads carry < 2 N): the Inspire thumb's pad can face the index pad only to
