@@ -41,13 +41,15 @@ Failure modes: pipetting - the bulb's peak force rises from 0-0.4 N (plain) to 0
 (contact) but is held in the band for 0-0.05 s of the 0.6-0.9 s needed; erasing -
 under-covered (contact 0-88 %, plain 17-88 %); insertion - the marker never reaches the
 hole in any of the 20 replays (end tilt 29-90 deg; peak pad force 0-5 N, 16 N once). In
-the three replays diagnosed (position layout: contact insertion_0000 and plain
-insertion_0000 at 1 kHz, contact insertion_0004 at 60 Hz) the grasp never engages (0
-frames held): at 3.7-4.4 s, as the human's pinch begins, the thumb's distal link strikes
-the marker (up to 334 N contact / 47 N plain) with its pad facing 125-147 deg away from
-the marker and 25-30 mm from its axis, and knocks it off the rack onto the table; no pad
-touches it (in insertion_0004 the index's intermediate link does, <= 2.4 N). Contact-aware F_R also steps the wrist by 17-18 mm and the hand
-by 18-25 deg in the one frame where the human's contact starts (plain: <= 5 mm, 2 deg);
+all 10 position-layout replays diagnosed at 1 kHz (plain and contact, every episode) the
+grasp never engages and no pad touches the marker (0 N s on the pads): 0.23-0.81 s before
+the human's first pad contact the bare thumb distal link (9 of 10; else the index's
+intermediate link) strikes it, with the thumb pad 23-27 mm from the marker's axis (radius
+7 mm) facing 134-143 deg away from it, and pushes it off the rack (0.26-1.9 N s through
+bare links): it ends lying on the table (9 of 10) or thrown off it. Contact-aware F_R
+also makes steps in its trajectory: its largest step in one 60 Hz frame is 24-27 mm at the
+wrist and 28-50 deg in a hand actuator (plain: 11-14 mm, 2.5-3.4 deg), e.g. 17-18 mm and
+18-25 deg in the frame where the human's contact starts (insertion_0000, _0004);
 fruit - plain never grips (0 of 3 in the basket, pads unloaded), contact grips and crushes
 the first fruit at 5.5-11 N through the bare thumb (its distal link, in both episodes
 checked; the pads carry < 2 N): the Inspire thumb's pad can face the index pad only to
