@@ -42,11 +42,12 @@ Failure modes: pipetting - the bulb's peak force rises from 0-0.4 N (plain) to 0
 under-covered (contact 0-88 %, plain 17-88 %); insertion - the marker never reaches the
 hole in any of the 20 replays (end tilt 29-90 deg; peak pad force 0-5 N, 16 N once). In
 all 10 position-layout replays diagnosed at 1 kHz (plain and contact, every episode) the
-grasp never engages and no pad touches the marker (0 N s on the pads): 0.23-0.81 s before
+grasp never engages and no pad touches the marker (0 N s on the pads): 0.22-0.81 s before
 the human's first pad contact the bare thumb distal link (9 of 10; else the index's
-intermediate link) strikes it, with the thumb pad 23-27 mm from the marker's axis (radius
-7 mm) facing 134-143 deg away from it, and pushes it off the rack (0.26-1.9 N s through
-bare links): it ends lying on the table (9 of 10) or thrown off it. Contact-aware F_R
+intermediate link) strikes it, with the thumb pad 24-26 mm from the marker's axis (radius
+7 mm) facing 135-144 deg away from it, and pushes it off the rack (0.26-1.9 N s through
+bare links): it ends lying on the table (9 of 10) or thrown off it
+(``tests/benchmarks/test_bench_insertion_contacts.py``). Contact-aware F_R
 also makes steps in its trajectory: its largest step in one 60 Hz frame is 24-27 mm at the
 wrist and 28-50 deg in a hand actuator (plain: 11-14 mm, 2.5-3.4 deg), e.g. 17-18 mm and
 18-25 deg in the frame where the human's contact starts (insertion_0000, _0004);
