@@ -157,7 +157,8 @@ def test_session_pooled_latencies_are_close_to_truth():
         ep, _, _ = synthetic.synthetic_episode(10.0, seed=20 + seed, images=True)
         fitted = {s: sync.fit_clock(a.host_ns, a.device_ns, STREAMS[s].period_ns) for s, a in ep.streams.items()}
         diags.append(sync.estimate_latencies(ep, fitted, cfg)[1])
-    pooled = sync.pool_latencies(diags, cfg.latency_pairs)
+    pooled, refused = sync.pool_latencies(diags, cfg)
+    assert set(refused) == {"pose"}, refused  # no pose lag accepted: refused, with the reason
     lat = synthetic.SYNTH_LATENCY_MS
     assert abs(pooled["glove"] / MS - (lat["glove"] - lat["tactile"])) < 4.0, pooled
     # the camera is chained through the pose, whose 2 ms relative latency the
@@ -167,6 +168,29 @@ def test_session_pooled_latencies_are_close_to_truth():
     ep, truth, _ = synthetic.synthetic_episode(10.0, seed=99)
     errs = sync.align(ep, "offset", sync.SyncConfig(latency_ns=pooled), truth=truth).report["streams"]
     assert errs["camera"]["abs_error_ms"]["p95"] < 8.34 and errs["glove"]["abs_error_ms"]["p95"] < 8.34, errs
+
+
+def _diags(stream: str, lags_ms: list[float]) -> list[dict]:
+    return [{stream: {"reference": "tactile", "lag_ms": v, "xcorr": 0.5, "used": True}} for v in lags_ms]
+
+
+def test_pooling_refuses_disagreeing_lags():
+    """Three accepted pose lags that disagree (as on data/sample: -22, +9, +10 ms) are
+    not pooled - their median would be a confident wrong latency; agreeing ones are."""
+    cfg = sync.SyncConfig()
+    pooled, refused = sync.pool_latencies(_diags("pose", [-22.45, 9.01, 10.04]), cfg)
+    assert "pose" not in pooled and "disagree" in refused["pose"], (pooled, refused)
+    pooled, refused = sync.pool_latencies(_diags("pose", [1.2, 2.9, 2.1, 3.5]), cfg)
+    assert pooled["pose"] == int(round(np.median([1.2, 2.9, 2.1, 3.5]) * 1e6)) and "pose" not in refused
+    # the bound is one period of the stream: 16.7 ms of camera lag spread is too much, 3 ms is not
+    cam = [{**d, "pose": {"lag_ms": 2.0, "used": True}} for d in _diags("camera", [40.0, 43.0, 46.0, 60.0, 30.0])]
+    pooled, refused = sync.pool_latencies(cam, cfg)
+    assert "camera" not in refused and pooled["camera"] == pooled["pose"] + 43_000_000, (pooled, refused)
+    pooled, refused = sync.pool_latencies(_diags("camera", [10.0, 30.0, 50.0, 70.0]), cfg)
+    assert "camera" in refused and "camera" not in pooled
+    # too few episodes: refused even when they agree
+    pooled, refused = sync.pool_latencies(_diags("glove", [13.0, 13.5]), cfg)
+    assert "glove" not in pooled and "only 2" in refused["glove"], refused
 
 
 def test_frame_columns_and_nullable_indices(tmp_path):

@@ -33,7 +33,9 @@ Two methods:
        camera rides on the wrist), chained through the pose's latency. An estimate is used
        only when its correlation peak is clear (``min_xcorr``), else the latency is 0.
        Device latencies are constants, so :func:`align_session` pools the accepted
-       estimates of all episodes (median) and aligns every episode with them;
+       estimates of all episodes (median) and aligns every episode with them - only
+       where at least 3 episodes' lags agree within a sample period of the stream
+       (:func:`pool_latencies`); a refused stream stays at 0, the reason in the summary;
     3. nearest-neighbour matching of the corrected stamps to the corrected anchors.
 
 Measured on data/sample (20 simulated episodes; sensor latencies tactile ~2, glove ~15,
@@ -106,6 +108,10 @@ class SyncConfig:
             clock-line de-jittering).
         max_lag_ns: largest latency the cross-correlation searches (+/-).
         min_xcorr: smallest peak correlation coefficient accepted as a latency estimate.
+        pool_min_episodes: session pooling (:func:`pool_latencies`) - fewest episodes with
+            an accepted lag for a stream's latency to be pooled.
+        pool_max_iqr_periods: session pooling - largest interquartile range of the
+            accepted lags, in periods of the stream itself (see :func:`pool_latencies`).
         smooth_ns: moving-average window applied to event signals before differencing.
         latency_pairs: (stream, reference) cross-correlations, in order; a stream's
             latency = its lag behind the reference + the reference's latency.
@@ -117,6 +123,10 @@ class SyncConfig:
     estimate_latency: bool = True
     max_lag_ns: int = 100_000_000
     min_xcorr: float = 0.3
+    # 3: the fewest lags whose interquartile range says anything about their agreement
+    pool_min_episodes: int = 3
+    # one sample period: lags further apart than that disagree on which sample matches
+    pool_max_iqr_periods: float = 1.0
     smooth_ns: int = 20_000_000
     latency_pairs: tuple[tuple[str, str], ...] = (("glove", "tactile"), ("pose", "tactile"), ("camera", "pose"))
 
@@ -131,6 +141,8 @@ class SyncConfig:
             raise ConfigError("SyncConfig: tolerances must be positive nanoseconds")
         if self.max_lag_ns <= 0 or self.smooth_ns <= 0:
             raise ConfigError("SyncConfig: max_lag_ns and smooth_ns must be positive")
+        if self.pool_min_episodes < 1 or self.pool_max_iqr_periods <= 0:
+            raise ConfigError("SyncConfig: pool_min_episodes must be >= 1 and pool_max_iqr_periods > 0")
         if not 0.0 <= self.min_xcorr <= 1.0:
             raise ConfigError(f"SyncConfig: min_xcorr must lie in [0, 1], got {self.min_xcorr}")
 
@@ -699,17 +711,46 @@ def _latency_job(args: tuple) -> dict[str, Any]:
         return {"episode_id": episode_id, "error": f"{exc.__class__.__name__}: {exc}"}
 
 
-def pool_latencies(diags: list[dict[str, dict[str, Any]]], pairs: tuple[tuple[str, str], ...]) -> dict[str, int]:
-    """Session latencies (ns) from per-episode diagnostics: per stream, the median of
-    the accepted lags, chained through the reference as in :func:`estimate_latencies`.
-    Device latencies are constant up to a small per-episode spread, so the median over a
-    session's episodes is far less noisy than one episode's estimate."""
+def pool_latencies(diags: list[dict[str, dict[str, Any]]], config: SyncConfig
+                   ) -> tuple[dict[str, int], dict[str, str]]:
+    """Session latencies (ns) from per-episode diagnostics, pooled only where the
+    episodes agree.
+
+    Per stream of ``config.latency_pairs`` (in order), the lags accepted per episode
+    (``used``) are pooled - their median, chained through the reference's pooled latency
+    as in :func:`estimate_latencies` - when there are at least ``pool_min_episodes`` of
+    them and their interquartile range is at most ``pool_max_iqr_periods`` of the
+    stream's own sample period. Otherwise the stream is refused, with the reason: a
+    correlation peak that passes ``min_xcorr`` can still sit at a wrong lag, and episodes
+    whose lags disagree by more than a sample period do not agree on which sample is the
+    matching one, so their median would pick one at random.
+
+    Args:
+        diags: per episode, stream -> {"lag_ms", "used", ...} (:func:`estimate_latencies`).
+        config: pairs and the pooling thresholds.
+    Returns:
+        (pooled stream -> ns, refused stream -> reason); streams with no accepted lag at
+        all are refused too.
+    """
     out: dict[str, int] = {}
-    for stream, ref in pairs:
-        lags = [d[stream]["lag_ms"] for d in diags if d.get(stream, {}).get("used")]
-        if lags:
+    refused: dict[str, str] = {}
+    for stream, ref in config.latency_pairs:
+        lags = np.array([d[stream]["lag_ms"] for d in diags if d.get(stream, {}).get("used")], np.float64)
+        bound_ms = config.pool_max_iqr_periods * STREAMS[stream].period_ns / 1e6
+        if lags.size == 0:
+            refused[stream] = f"no episode's correlation peak reached min_xcorr {config.min_xcorr}"
+            continue
+        iqr = float(np.subtract(*np.percentile(lags, [75, 25])))
+        if lags.size < config.pool_min_episodes:
+            refused[stream] = (f"only {lags.size} episode(s) with an accepted lag "
+                               f"(at least {config.pool_min_episodes} needed)")
+        elif iqr > bound_ms:
+            refused[stream] = (f"accepted lags disagree: {np.round(np.sort(lags), 1).tolist()} ms over "
+                               f"{lags.size} episodes, interquartile range {iqr:.1f} ms > {bound_ms:.1f} ms "
+                               f"({config.pool_max_iqr_periods:g} x the {stream} period)")
+        else:
             out[stream] = out.get(ref, 0) + int(round(float(np.median(lags)) * 1e6))
-    return out
+    return out, refused
 
 
 class AlignSummary(TypedDict, total=False):
@@ -718,6 +759,7 @@ class AlignSummary(TypedDict, total=False):
     method: str  # "paper" / "offset"
     session_dir: str
     pooled_latency_ns: dict[str, int] | None  # stream -> latency (ns) pooled over the session; None: not pooled
+    latency_refused: dict[str, str]  # stream -> why its latency was not pooled (it is then left at 0)
     calibration: str  # the rig_calibration.json used, when one was
 
 
@@ -737,8 +779,9 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         session_dir: folder with session.json; out_dir: output root; method: "paper" /
         "offset"; workers: processes (1 = in this process) or an Executor; progress: tqdm bars;
         pool: ``offset`` only - first estimate latencies on every episode, then align all
-        with the session medians (:func:`pool_latencies`); streams given in
-        ``config.latency_ns`` are kept as given.
+        with the session medians (:func:`pool_latencies`) where the episodes agree (a
+        refused stream stays at 0 in every episode; ``summary["latency_refused"]`` says
+        why); streams given in ``config.latency_ns`` are kept as given.
         calibration: a ``rig_calibration.json`` (:func:`load_latencies`):
         its latencies join ``config.latency_ns`` (those given there win) for either
         method; None: the method as configured.
@@ -757,19 +800,22 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
     check_disjoint([sess.root], out, input_what="session")  # never write into the recording
     out.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, int] | None = None
+    refused: dict[str, str] = {}
     to_estimate = [p for p in config.latency_pairs if p[0] not in config.latency_ns]
     if method == "offset" and pool and config.estimate_latency and to_estimate:
         est = map_episodes(_latency_job, [(r.episode_id, str(sess.episode_dir(r)), config) for r in sess.episodes],
                            workers, "latency", progress, inputs=lambda j: [j[1]], outputs=[out],
                            lost=lambda j, why: {"episode_id": j[0], "error": why})
-        pooled = pool_latencies([e.get("latency", {}) for e in est], config.latency_pairs)
-        config = replace(config, latency_ns={**pooled, **config.latency_ns})
+        pooled, refused = pool_latencies([e.get("latency", {}) for e in est], config)
+        # a refused stream stays at 0 in every episode: its per-episode estimates are what was refused
+        config = replace(config, latency_ns={**{s: 0 for s in refused}, **pooled, **config.latency_ns})
     jobs = [(r.episode_id, str(sess.episode_dir(r)), str(out / r.episode_id), method, config, quality_config)
             for r in sess.episodes]
     results = map_episodes(_episode_job, jobs, workers, f"align ({method})", progress, inputs=lambda j: [j[1]],
                            outputs=[out], lost=lambda j, why: {"episode_id": j[0], "status": "error", "passed": False,
                                                                "reasons": [why]})
     summary: AlignSummary = {"method": method, "session_dir": str(session_dir), "pooled_latency_ns": pooled,
+                             **({"latency_refused": refused} if pooled is not None else {}),
                              **({} if calibration is None else {"calibration": str(calibration)})}
     report = StageReport(
         "align", done=[r["episode_id"] for r in results if r["status"] == "aligned" and r["passed"]],
