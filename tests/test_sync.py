@@ -193,6 +193,28 @@ def test_pooling_refuses_disagreeing_lags():
     assert "glove" not in pooled and "only 2" in refused["glove"], refused
 
 
+def test_camera_prior_is_refined_within_its_window():
+    """A calibrated camera latency as a prior (prior_ns): refined on the episode when the
+    truth lies within the window and the peak is clear, kept when the peak is not inside."""
+    ep, truth, _ = synthetic.synthetic_episode(10.0, seed=21, images=True)
+    lat = synthetic.SYNTH_LATENCY_MS
+    true_cam = (lat["camera"] - lat["tactile"]) * MS
+    pose = int((lat["pose"] - lat["tactile"]) * MS)
+    fitted = {s: sync.fit_clock(a.host_ns, a.device_ns, STREAMS[s].period_ns) for s, a in ep.streams.items()}
+    near = sync.SyncConfig(latency_ns={"pose": pose, "glove": 13 * MS}, prior_ns={"camera": int(true_cam) + 12 * MS})
+    off, diag = sync.estimate_latencies(ep, fitted, near)
+    assert diag["camera"]["used"] and abs(off["camera"] - true_cam) < 3 * MS, (off, diag)
+    assert diag["camera"]["prior_ms"] == 55.0  # 12 ms off: the fixed prior picks the neighbouring frame
+    # the truth 40 ms outside a 16.7 ms window: the best lag is at the window's edge, no peak
+    far = sync.SyncConfig(latency_ns={"pose": pose, "glove": 13 * MS}, prior_ns={"camera": int(true_cam) + 40 * MS})
+    off, diag = sync.estimate_latencies(ep, fitted, far)
+    assert not diag["camera"]["used"] and off["camera"] == int(true_cam) + 40 * MS, (off, diag)
+    errs = sync.align(ep, "offset", near, truth=truth).report["streams"]["camera"]["abs_error_ms"]
+    fixed = sync.align(ep, "offset", sync.SyncConfig(latency_ns={**near.latency_ns, "camera": near.prior_ns["camera"]}),
+                       truth=truth).report["streams"]["camera"]["abs_error_ms"]
+    assert errs["p95"] < fixed["p95"], (errs, fixed)
+
+
 def test_frame_columns_and_nullable_indices(tmp_path):
     ep, truth, _ = synthetic.synthetic_episode(3.0, seed=5)
     ep.streams["camera"] = StreamArrays("camera", np.array([], np.int64), None, {})
@@ -268,6 +290,19 @@ def test_align_session_parallel_reports_failures(tmp_path):
         table, report = aligned.read_aligned(tmp_path / "aligned" / k)
         assert report["has_truth"] and report["streams"]["pose"]["abs_error_ms"]["p95"] < 8.34
     assert sync.read_session_report(tmp_path / "aligned") == rep
+    # two episodes are too few to pool: every estimated stream is refused, with the reason
+    assert set(rep.summary["latency_refused"]) == {"glove", "pose", "camera"}, rep.summary
+    # with a rig calibration the offset method keeps its glove and pose latencies and
+    # refines the camera's per episode around the calibrated value
+    cal = tmp_path / "rig_calibration.json"
+    lat = {"glove": 13 * MS, "pose": 2 * MS, "camera": 50 * MS}
+    cal.write_text(json.dumps({"format": sync.FORMAT, "latency_ns": lat}))
+    crep = sync.align_session(sess.root, tmp_path / "calibrated", "offset", workers=1, progress=False, calibration=cal)
+    assert crep.summary["pooled_latency_ns"] is None and crep.done == ["ep0", "ep1"]
+    report = aligned.read_aligned(tmp_path / "calibrated" / "ep0")[1]
+    assert {s: report["offsets_ns"][s] for s in ("glove", "pose")} == {"glove": 13 * MS, "pose": 2 * MS}
+    cam = report["latency"]["camera"]
+    assert cam["prior_ms"] == 50.0 and abs(report["offsets_ns"]["camera"] - 50 * MS) <= sync.SyncConfig().refine_window_ns
     # the next stage reads these files: aligned -> denoised, with metrics from the truth
     from dexvitac_lib.process import denoise
 

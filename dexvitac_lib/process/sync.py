@@ -48,7 +48,9 @@ tests/test_sync.py.
 A rig calibration (:mod:`.calibration`, ``align --calibration rig_calibration.json``)
 measures the latencies once per rig from a calibration routine; they go into
 ``SyncConfig.latency_ns``: ``paper`` then applies its rule to the host stamps minus the
-latencies, ``offset`` uses them instead of the cross-correlation estimates.
+latencies, ``offset`` uses them instead of the cross-correlation estimates, except the
+camera's, which it refines per episode within one camera period of the calibrated value
+(``SyncConfig.prior_ns``), keeping the calibration without a clear correlation peak.
 
 Both are vectorised (``numpy.searchsorted``; no Python loop per sample).
 
@@ -104,6 +106,16 @@ class SyncConfig:
             host stamps before the paper's rule; ``offset``: they replace the
             cross-correlation estimate. ``{}`` (default): ``paper`` uses the stamps as
             recorded, ``offset`` estimates all.
+        prior_ns: ``offset`` method - latencies (ns, relative to tactile) that are refined per
+            episode: the cross-correlation searches only within +/- ``refine_window_ns`` of
+            the prior and keeps the prior unless it finds a clear peak there (a maximum
+            inside the window reaching ``min_xcorr``). :func:`align_session` puts a rig
+            calibration's ``refine_streams`` here.
+        refine_window_ns: half-width of the refinement search (default one camera period:
+            a calibrated latency is right to within a frame, its per-episode drift is not).
+        refine_streams: streams whose calibrated latency :func:`align_session` refines per
+            episode with the ``offset`` method (the camera: its latency varies by a few ms
+            from one recording to the next, more than the calibration's error).
         estimate_latency: ``offset`` method - estimate latencies at all (False: only the
             clock-line de-jittering).
         max_lag_ns: largest latency the cross-correlation searches (+/-).
@@ -120,6 +132,9 @@ class SyncConfig:
     tolerance_ns: dict[str, int] = field(default_factory=dict)
     default_tolerance_ns: int = _HALF_ANCHOR_NS
     latency_ns: dict[str, int] = field(default_factory=dict)
+    prior_ns: dict[str, int] = field(default_factory=dict)
+    refine_window_ns: int = int(round(1e9 / 60))
+    refine_streams: tuple[str, ...] = ("camera",)
     estimate_latency: bool = True
     max_lag_ns: int = 100_000_000
     min_xcorr: float = 0.3
@@ -134,13 +149,13 @@ class SyncConfig:
         for pair in self.latency_pairs:
             if len(pair) != 2 or not set(pair) <= set(STREAMS) or pair[0] == ANCHOR:
                 raise ConfigError(f"SyncConfig: latency pair {pair} must be (stream, reference stream), stream != tactile")
-        for name in (*self.tolerance_ns, *self.latency_ns):
+        for name in (*self.tolerance_ns, *self.latency_ns, *self.prior_ns, *self.refine_streams):
             if name not in STREAMS:
                 raise ConfigError(f"SyncConfig: unknown stream '{name}' (streams: {sorted(STREAMS)})")
         if self.default_tolerance_ns <= 0 or any(v <= 0 for v in self.tolerance_ns.values()):
             raise ConfigError("SyncConfig: tolerances must be positive nanoseconds")
-        if self.max_lag_ns <= 0 or self.smooth_ns <= 0:
-            raise ConfigError("SyncConfig: max_lag_ns and smooth_ns must be positive")
+        if self.max_lag_ns <= 0 or self.smooth_ns <= 0 or self.refine_window_ns <= 0:
+            raise ConfigError("SyncConfig: max_lag_ns, smooth_ns and refine_window_ns must be positive")
         if self.pool_min_episodes < 1 or self.pool_max_iqr_periods <= 0:
             raise ConfigError("SyncConfig: pool_min_episodes must be >= 1 and pool_max_iqr_periods > 0")
         if not 0.0 <= self.min_xcorr <= 1.0:
@@ -359,23 +374,24 @@ def _on_grid(t_ns: np.ndarray, x: np.ndarray, grid: np.ndarray, smooth: int) -> 
     return np.gradient(y)
 
 
-def xcorr_lag(ref: np.ndarray, sig: np.ndarray, max_lag: int) -> tuple[float, float]:
-    """Lag (in grid samples) maximising corr(ref(t), sig(t + lag)), and that correlation.
+def xcorr_lag(ref: np.ndarray, sig: np.ndarray, max_lag: int, centre: int = 0) -> tuple[float, float]:
+    """Lag (in grid samples) maximising corr(ref(t), sig(t + lag)) over
+    ``centre +/- max_lag``, and that correlation.
 
     ``sig`` late by L samples relative to ``ref`` gives lag = +L. Sub-sample peak by
-    parabolic interpolation. Returns (0, 0) for a flat signal.
+    parabolic interpolation. Returns (centre, 0) for a flat signal.
     """
     a = ref - ref.mean()
     b = sig - sig.mean()
     na, nb = np.sqrt(a @ a), np.sqrt(b @ b)
     if na == 0 or nb == 0:
-        return 0.0, 0.0
+        return float(centre), 0.0
     # c[mid + k] = sum_t a[t] b[t + k], by FFT (numpy's: scipy.signal costs seconds to import)
     n = 1 << int(np.ceil(np.log2(a.size + b.size)))
     full = np.fft.irfft(np.fft.rfft(b, n) * np.conj(np.fft.rfft(a, n)), n)
     c = np.concatenate([full[n - (a.size - 1):], full[: b.size]]) / (na * nb)
     mid = a.size - 1
-    lo, hi = max(mid - max_lag, 0), min(mid + max_lag, c.size - 1)
+    lo, hi = max(mid + centre - max_lag, 0), min(mid + centre + max_lag, c.size - 1)
     k = lo + int(np.argmax(c[lo : hi + 1]))
     peak = float(c[k])
     frac = 0.0
@@ -462,7 +478,9 @@ def estimate_latencies(
     the de-jittered stamps, smoothed, differentiated) is added to the reference's own
     latency (tactile: 0). Streams in ``config.latency_ns`` keep that value (and serve
     as references with it). A lag is used only when its correlation peak reaches
-    ``min_xcorr`` inside +/- ``max_lag_ns``; else the stream keeps latency 0.
+    ``min_xcorr`` inside +/- ``max_lag_ns``; else the stream keeps latency 0. Streams in
+    ``config.prior_ns`` are searched only within +/- ``refine_window_ns`` of their prior,
+    which they keep without such a peak (diagnostics then add "prior_ms").
 
     Args:
         episode: the episode (force, ergonomics, pose velocities, JPEG frames are read).
@@ -471,7 +489,7 @@ def estimate_latencies(
         offsets (stream -> ns) and diagnostics (stream -> {"reference", "lag_ms",
         "xcorr", "used"}).
     """
-    offsets = {s: int(config.latency_ns.get(s, 0)) for s in stamps}
+    offsets = {s: int(config.latency_ns.get(s, config.prior_ns.get(s, 0))) for s in stamps}
     diag: dict[str, dict[str, Any]] = {}
     pairs = [(s, r) for s, r in config.latency_pairs if s not in config.latency_ns]  # fixed ones stay
     need_cam = any(s == "camera" for s, _ in pairs)
@@ -493,10 +511,17 @@ def estimate_latencies(
         t_r = sig[key_r][0] - offsets.get(ref, 0)
         a = _on_grid(t_r, sig[key_r][1], grid, smooth)
         b = _on_grid(sig[key_s][0], sig[key_s][1], grid, smooth)
-        lag, peak = xcorr_lag(a, b, max_lag)
-        used = peak >= config.min_xcorr and abs(lag) < max_lag
+        if stream in config.prior_ns:  # refine around the prior: its lag behind the reference
+            centre = int(round((config.prior_ns[stream] - offsets.get(ref, 0)) / grid_ns))
+            half = max(1, config.refine_window_ns // grid_ns)
+        else:
+            centre, half = 0, max_lag
+        lag, peak = xcorr_lag(a, b, half, centre)
+        used = peak >= config.min_xcorr and abs(lag - centre) < half  # a maximum at the edge is no peak
         diag[stream] = {"reference": ref, "lag_ms": round(lag * grid_ns / 1e6, 3), "xcorr": round(peak, 3),
                         "used": bool(used)}
+        if stream in config.prior_ns:
+            diag[stream]["prior_ms"] = round(config.prior_ns[stream] / 1e6, 3)
         if used:
             offsets[stream] = offsets.get(ref, 0) + int(round(lag * grid_ns))
     return offsets, diag
@@ -549,7 +574,7 @@ def align_offset(episode: Episode, config: SyncConfig | None = None, truth: pd.D
     for s, arr in episode.streams.items():
         if s in STREAMS and len(arr):
             fitted[s] = fit_clock(arr.host_ns, arr.device_ns, STREAMS[s].period_ns)
-    offsets: dict[str, int] = {s: 0 for s in (ANCHOR, *MATCHED)}
+    offsets: dict[str, int] = {s: int(config.prior_ns.get(s, 0)) for s in (ANCHOR, *MATCHED)}
     diag: dict[str, dict[str, float]] = {}
     if config.estimate_latency:
         est, diag = estimate_latencies(episode, fitted, config)
@@ -730,11 +755,13 @@ def pool_latencies(diags: list[dict[str, dict[str, Any]]], config: SyncConfig
         config: pairs and the pooling thresholds.
     Returns:
         (pooled stream -> ns, refused stream -> reason); streams with no accepted lag at
-        all are refused too.
+        all are refused too; streams in ``config.latency_ns`` or ``prior_ns`` are skipped.
     """
     out: dict[str, int] = {}
     refused: dict[str, str] = {}
     for stream, ref in config.latency_pairs:
+        if stream in config.latency_ns or stream in config.prior_ns:  # given, or refined per episode
+            continue
         lags = np.array([d[stream]["lag_ms"] for d in diags if d.get(stream, {}).get("used")], np.float64)
         bound_ms = config.pool_max_iqr_periods * STREAMS[stream].period_ns / 1e6
         if lags.size == 0:
@@ -784,7 +811,9 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         why); streams given in ``config.latency_ns`` are kept as given.
         calibration: a ``rig_calibration.json`` (:func:`load_latencies`):
         its latencies join ``config.latency_ns`` (those given there win) for either
-        method; None: the method as configured.
+        method, except that ``offset`` refines those of ``config.refine_streams`` per
+        episode around the calibrated value (``config.prior_ns``); None: the method as
+        configured.
     """
     from dataclasses import replace
 
@@ -794,14 +823,18 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         raise ConfigError(f"unknown alignment method '{method}' (choose from {sorted(METHODS)})")
     config = config or SyncConfig()
     if calibration is not None:
-        config = replace(config, latency_ns={**load_latencies(calibration), **config.latency_ns})
+        cal = {s: v for s, v in load_latencies(calibration).items() if s not in config.latency_ns}
+        # offset: the refine_streams' calibrated latencies are priors, refined per episode
+        prior = {s: v for s, v in cal.items() if method == "offset" and s in config.refine_streams}
+        config = replace(config, latency_ns={**{s: v for s, v in cal.items() if s not in prior}, **config.latency_ns},
+                         prior_ns={**prior, **config.prior_ns})
     sess = session_mod.load_session(session_dir)
     out = Path(out_dir)
     check_disjoint([sess.root], out, input_what="session")  # never write into the recording
     out.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, int] | None = None
     refused: dict[str, str] = {}
-    to_estimate = [p for p in config.latency_pairs if p[0] not in config.latency_ns]
+    to_estimate = [p for p in config.latency_pairs if p[0] not in config.latency_ns and p[0] not in config.prior_ns]
     if method == "offset" and pool and config.estimate_latency and to_estimate:
         est = map_episodes(_latency_job, [(r.episode_id, str(sess.episode_dir(r)), config) for r in sess.episodes],
                            workers, "latency", progress, inputs=lambda j: [j[1]], outputs=[out],

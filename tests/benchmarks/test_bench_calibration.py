@@ -1,6 +1,8 @@
 """Rig latency calibration over several random rigs (issue #16): per rig and stream the
 estimated latency's error against the simulated truth, and the held-out episode's
-alignment error (mean / p95 / max |error| ms) with the calibration.
+alignment error (mean / p95 / max |error| ms) with the calibration, fixed and with the
+camera refined per episode around it (``SyncConfig.prior_ns``, as ``align --method offset
+--calibration`` does).
 
 Run ``nice -n 10 python -m pytest tests/benchmarks/test_bench_calibration.py -m benchmarks -s``
 (``DEXVITAC_CAL_RIGS=11:16`` picks the rig seeds, ``DEXVITAC_CAL_CAMERA=32`` the camera
@@ -32,6 +34,7 @@ def test_latency_error_over_random_rigs():
     streams = ("glove", "pose") + (("camera",) if size else ())
     errors = {s: [] for s in streams}
     held = {s: [] for s in streams}
+    refined = []  # camera held-out p95 with the calibration as a prior refined on the episode
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(a, b):
             root = Path(tmp) / f"rig{seed}"
@@ -43,6 +46,12 @@ def test_latency_error_over_random_rigs():
             truth = calibration.true_latencies(root / "cal")
             ep, tr = read_episode(root / "held_out"), read_truth(root / "held_out")
             res = sync.align(ep, "offset", sync.SyncConfig(latency_ns=dict(doc["latency_ns"])), tr)
+            if "camera" in streams:
+                lat = dict(doc["latency_ns"])
+                prior = sync.SyncConfig(latency_ns={k: v for k, v in lat.items() if k != "camera"},
+                                        prior_ns={"camera": lat["camera"]})
+                ref = sync.align(ep, "offset", prior, tr).report
+                refined.append((ref["streams"]["camera"]["abs_error_ms"]["p95"], ref["latency"]["camera"]))
             line = [f"rig {seed}:"]
             for s in streams:
                 st = doc["streams"][s]
@@ -52,6 +61,11 @@ def test_latency_error_over_random_rigs():
                 held[s].append(e)
                 line.append(f"{s} true {truth[s] / 1e6:6.1f} ms error {err:+5.2f} ms (n {st['n_events']:2d}), "
                             f"held-out mean/p95/max {e['mean']:.1f}/{e['p95']:.1f}/{e['max']:.1f} ms;")
+            if refined:
+                p95, d = refined[-1]
+                line.append(f"camera refined: peak {d['xcorr']:.2f} at {d['lag_ms']:+.1f} ms behind pose "
+                            f"({'used' if d['used'] else 'prior kept'}), held-out p95 {p95:.1f} ms "
+                            f"(true {truth['camera'] / 1e6 - truth['pose'] / 1e6:+.1f} rel. to pose in calibration);")
             print(" ".join(line), flush=True)
     print("\nper stream over rigs: |estimate error| ms and held-out p95 ms")
     for s in streams:
@@ -60,4 +74,9 @@ def test_latency_error_over_random_rigs():
         print(f"  {s:7s} |error| median {np.median(err):.2f} max {err.max():.2f} "
               f"(within 2 ms on {int((err <= 2.0).sum())} of {err.size} rigs); held-out p95 max {max(p95):.1f} ms "
               f"(<= {HALF_FRAME_MS:.1f} ms on {sum(p <= HALF_FRAME_MS for p in p95)} of {len(p95)} rigs)")
+    if refined:
+        p95 = [p for p, _ in refined]
+        print(f"  camera refined per episode: held-out p95 max {max(p95):.1f} ms (<= {HALF_FRAME_MS:.1f} ms on "
+              f"{sum(p <= HALF_FRAME_MS for p in p95)} of {len(p95)} rigs; refinement used on "
+              f"{sum(d['used'] for _, d in refined)})")
     assert all(len(v) == b - a for v in errors.values())
