@@ -51,6 +51,12 @@ measures the latencies once per rig from a calibration routine; they go into
 latencies, ``offset`` uses them instead of the cross-correlation estimates, except the
 camera's, which it refines per episode within one camera period of the calibrated value
 (``SyncConfig.prior_ns``), keeping the calibration without a clear correlation peak.
+Measured on random rigs 11-15 (tests/benchmarks/test_bench_calibration.py, 32 px camera,
+2.5 s held-out pipetting episode): the camera-vs-wrist peaks inside the window are only
+0.03-0.10 (a threshold of ``min_xcorr`` 0.3 would keep the calibration on all five: p95
+4-12 ms, <= 8.3 ms on 1 of 5); accepting the in-window maximum (``refine_min_xcorr`` 0)
+gives p95 4-8 ms, <= 8.3 ms on 5 of 5. That threshold was chosen on these rigs; rigs
+16-20, not looked at before, give the figures in the benchmark's docstring.
 
 Both are vectorised (``numpy.searchsorted``; no Python loop per sample).
 
@@ -108,11 +114,17 @@ class SyncConfig:
             recorded, ``offset`` estimates all.
         prior_ns: ``offset`` method - latencies (ns, relative to tactile) that are refined per
             episode: the cross-correlation searches only within +/- ``refine_window_ns`` of
-            the prior and keeps the prior unless it finds a clear peak there (a maximum
-            inside the window reaching ``min_xcorr``). :func:`align_session` puts a rig
-            calibration's ``refine_streams`` here.
+            the prior and keeps the prior unless it finds a peak there (a maximum inside
+            the window, not at its edge, reaching ``refine_min_xcorr``). :func:`align_session`
+            puts a rig calibration's ``refine_streams`` here.
         refine_window_ns: half-width of the refinement search (default one camera period:
             a calibrated latency is right to within a frame, its per-episode drift is not).
+        refine_min_xcorr: smallest peak correlation accepted by the refinement. 0 by
+            default: the calibrated prior already confines the search to one period, the
+            job ``min_xcorr`` does for the blind +/- ``max_lag_ns`` search (rejecting
+            spurious peaks far away); image motion vs wrist speed correlates weakly
+            (0.03-0.10 on a short task episode) but its maximum near the prior still
+            locates the lag (see the module doc).
         refine_streams: streams whose calibrated latency :func:`align_session` refines per
             episode with the ``offset`` method (the camera: its latency varies by a few ms
             from one recording to the next, more than the calibration's error).
@@ -134,6 +146,7 @@ class SyncConfig:
     latency_ns: dict[str, int] = field(default_factory=dict)
     prior_ns: dict[str, int] = field(default_factory=dict)
     refine_window_ns: int = int(round(1e9 / 60))
+    refine_min_xcorr: float = 0.0
     refine_streams: tuple[str, ...] = ("camera",)
     estimate_latency: bool = True
     max_lag_ns: int = 100_000_000
@@ -158,8 +171,9 @@ class SyncConfig:
             raise ConfigError("SyncConfig: max_lag_ns, smooth_ns and refine_window_ns must be positive")
         if self.pool_min_episodes < 1 or self.pool_max_iqr_periods <= 0:
             raise ConfigError("SyncConfig: pool_min_episodes must be >= 1 and pool_max_iqr_periods > 0")
-        if not 0.0 <= self.min_xcorr <= 1.0:
-            raise ConfigError(f"SyncConfig: min_xcorr must lie in [0, 1], got {self.min_xcorr}")
+        if not (0.0 <= self.min_xcorr <= 1.0 and 0.0 <= self.refine_min_xcorr <= 1.0):
+            raise ConfigError(f"SyncConfig: min_xcorr and refine_min_xcorr must lie in [0, 1], "
+                              f"got {self.min_xcorr}, {self.refine_min_xcorr}")
 
     def tolerance(self, stream: str) -> int:
         return int(self.tolerance_ns.get(stream, self.default_tolerance_ns))
@@ -479,8 +493,9 @@ def estimate_latencies(
     latency (tactile: 0). Streams in ``config.latency_ns`` keep that value (and serve
     as references with it). A lag is used only when its correlation peak reaches
     ``min_xcorr`` inside +/- ``max_lag_ns``; else the stream keeps latency 0. Streams in
-    ``config.prior_ns`` are searched only within +/- ``refine_window_ns`` of their prior,
-    which they keep without such a peak (diagnostics then add "prior_ms").
+    ``config.prior_ns`` are searched only within +/- ``refine_window_ns`` of their prior
+    (threshold ``refine_min_xcorr``), which they keep without a peak there (diagnostics
+    then add "prior_ms").
 
     Args:
         episode: the episode (force, ergonomics, pose velocities, JPEG frames are read).
@@ -513,11 +528,11 @@ def estimate_latencies(
         b = _on_grid(sig[key_s][0], sig[key_s][1], grid, smooth)
         if stream in config.prior_ns:  # refine around the prior: its lag behind the reference
             centre = int(round((config.prior_ns[stream] - offsets.get(ref, 0)) / grid_ns))
-            half = max(1, config.refine_window_ns // grid_ns)
+            half, floor = max(1, config.refine_window_ns // grid_ns), config.refine_min_xcorr
         else:
-            centre, half = 0, max_lag
+            centre, half, floor = 0, max_lag, config.min_xcorr
         lag, peak = xcorr_lag(a, b, half, centre)
-        used = peak >= config.min_xcorr and abs(lag - centre) < half  # a maximum at the edge is no peak
+        used = peak >= floor and peak > 0 and abs(lag - centre) < half  # a maximum at the edge is no peak
         diag[stream] = {"reference": ref, "lag_ms": round(lag * grid_ns / 1e6, 3), "xcorr": round(peak, 3),
                         "used": bool(used)}
         if stream in config.prior_ns:
