@@ -55,8 +55,10 @@ Measured on random rigs 11-15 (tests/benchmarks/test_bench_calibration.py, 32 px
 2.5 s held-out pipetting episode): the camera-vs-wrist peaks inside the window are only
 0.03-0.10 (a threshold of ``min_xcorr`` 0.3 would keep the calibration on all five: p95
 4-12 ms, <= 8.3 ms on 1 of 5); accepting the in-window maximum (``refine_min_xcorr`` 0)
-gives p95 4-8 ms, <= 8.3 ms on 5 of 5. That threshold was chosen on these rigs; rigs
-16-20, not looked at before, give the figures in the benchmark's docstring.
+gives p95 4-8 ms, <= 8.3 ms on 5 of 5. That threshold was chosen on these rigs. On rigs
+17-20, not looked at before (16's calibration is refused: its wrist stops are too
+inconsistent), the refinement finds an interior peak on 1 of 4 and there makes p95 worse
+(13 -> 14 ms); the others keep the calibration (p95 2-4 ms): no gain on fresh rigs.
 
 Both are vectorised (``numpy.searchsorted``; no Python loop per sample).
 

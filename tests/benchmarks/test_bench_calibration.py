@@ -2,7 +2,9 @@
 estimated latency's error against the simulated truth, and the held-out episode's
 alignment error (mean / p95 / max |error| ms) with the calibration, fixed and with the
 camera refined per episode around it (``SyncConfig.prior_ns``, as ``align --method offset
---calibration`` does).
+--calibration`` does). Camera held-out p95 <= 8.3 ms, fixed -> refined: rigs 11-15
+1 -> 5 of 5 (the refinement's threshold was chosen on them), rigs 17-20 3 -> 3 of 4
+(worst 13 -> 14 ms; rig 16's calibration is refused).
 
 Run ``nice -n 10 python -m pytest tests/benchmarks/test_bench_calibration.py -m benchmarks -s``
 (``DEXVITAC_CAL_RIGS=11:16`` picks the rig seeds, ``DEXVITAC_CAL_CAMERA=32`` the camera
