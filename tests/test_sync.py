@@ -157,7 +157,8 @@ def test_session_pooled_latencies_are_close_to_truth():
         ep, _, _ = synthetic.synthetic_episode(10.0, seed=20 + seed, images=True)
         fitted = {s: sync.fit_clock(a.host_ns, a.device_ns, STREAMS[s].period_ns) for s, a in ep.streams.items()}
         diags.append(sync.estimate_latencies(ep, fitted, cfg)[1])
-    pooled = sync.pool_latencies(diags, cfg.latency_pairs)
+    pooled, refused = sync.pool_latencies(diags, cfg)
+    assert set(refused) == {"pose"}, refused  # no pose lag accepted: refused, with the reason
     lat = synthetic.SYNTH_LATENCY_MS
     assert abs(pooled["glove"] / MS - (lat["glove"] - lat["tactile"])) < 4.0, pooled
     # the camera is chained through the pose, whose 2 ms relative latency the
@@ -167,6 +168,51 @@ def test_session_pooled_latencies_are_close_to_truth():
     ep, truth, _ = synthetic.synthetic_episode(10.0, seed=99)
     errs = sync.align(ep, "offset", sync.SyncConfig(latency_ns=pooled), truth=truth).report["streams"]
     assert errs["camera"]["abs_error_ms"]["p95"] < 8.34 and errs["glove"]["abs_error_ms"]["p95"] < 8.34, errs
+
+
+def _diags(stream: str, lags_ms: list[float]) -> list[dict]:
+    return [{stream: {"reference": "tactile", "lag_ms": v, "xcorr": 0.5, "used": True}} for v in lags_ms]
+
+
+def test_pooling_refuses_disagreeing_lags():
+    """Three accepted pose lags that disagree (as on data/sample: -22, +9, +10 ms) are
+    not pooled - their median would be a confident wrong latency; agreeing ones are."""
+    cfg = sync.SyncConfig()
+    pooled, refused = sync.pool_latencies(_diags("pose", [-22.45, 9.01, 10.04]), cfg)
+    assert "pose" not in pooled and "disagree" in refused["pose"], (pooled, refused)
+    pooled, refused = sync.pool_latencies(_diags("pose", [1.2, 2.9, 2.1, 3.5]), cfg)
+    assert pooled["pose"] == int(round(np.median([1.2, 2.9, 2.1, 3.5]) * 1e6)) and "pose" not in refused
+    # the bound is one period of the stream: 16.7 ms of camera lag spread is too much, 3 ms is not
+    cam = [{**d, "pose": {"lag_ms": 2.0, "used": True}} for d in _diags("camera", [40.0, 43.0, 46.0, 60.0, 30.0])]
+    pooled, refused = sync.pool_latencies(cam, cfg)
+    assert "camera" not in refused and pooled["camera"] == pooled["pose"] + 43_000_000, (pooled, refused)
+    pooled, refused = sync.pool_latencies(_diags("camera", [10.0, 30.0, 50.0, 70.0]), cfg)
+    assert "camera" in refused and "camera" not in pooled
+    # too few episodes: refused even when they agree
+    pooled, refused = sync.pool_latencies(_diags("glove", [13.0, 13.5]), cfg)
+    assert "glove" not in pooled and "only 2" in refused["glove"], refused
+
+
+def test_camera_prior_is_refined_within_its_window():
+    """A calibrated camera latency as a prior (prior_ns): refined on the episode when the
+    truth lies within the window and the peak is clear, kept when the peak is not inside."""
+    ep, truth, _ = synthetic.synthetic_episode(10.0, seed=21, images=True)
+    lat = synthetic.SYNTH_LATENCY_MS
+    true_cam = (lat["camera"] - lat["tactile"]) * MS
+    pose = int((lat["pose"] - lat["tactile"]) * MS)
+    fitted = {s: sync.fit_clock(a.host_ns, a.device_ns, STREAMS[s].period_ns) for s, a in ep.streams.items()}
+    near = sync.SyncConfig(latency_ns={"pose": pose, "glove": 13 * MS}, prior_ns={"camera": int(true_cam) + 12 * MS})
+    off, diag = sync.estimate_latencies(ep, fitted, near)
+    assert diag["camera"]["used"] and abs(off["camera"] - true_cam) < 3 * MS, (off, diag)
+    assert diag["camera"]["prior_ms"] == 55.0  # 12 ms off: the fixed prior picks the neighbouring frame
+    # the truth 40 ms outside a 16.7 ms window: the best lag is at the window's edge, no peak
+    far = sync.SyncConfig(latency_ns={"pose": pose, "glove": 13 * MS}, prior_ns={"camera": int(true_cam) + 40 * MS})
+    off, diag = sync.estimate_latencies(ep, fitted, far)
+    assert not diag["camera"]["used"] and off["camera"] == int(true_cam) + 40 * MS, (off, diag)
+    errs = sync.align(ep, "offset", near, truth=truth).report["streams"]["camera"]["abs_error_ms"]
+    fixed = sync.align(ep, "offset", sync.SyncConfig(latency_ns={**near.latency_ns, "camera": near.prior_ns["camera"]}),
+                       truth=truth).report["streams"]["camera"]["abs_error_ms"]
+    assert errs["p95"] < fixed["p95"], (errs, fixed)
 
 
 def test_frame_columns_and_nullable_indices(tmp_path):
@@ -244,6 +290,19 @@ def test_align_session_parallel_reports_failures(tmp_path):
         table, report = aligned.read_aligned(tmp_path / "aligned" / k)
         assert report["has_truth"] and report["streams"]["pose"]["abs_error_ms"]["p95"] < 8.34
     assert sync.read_session_report(tmp_path / "aligned") == rep
+    # two episodes are too few to pool: every estimated stream is refused, with the reason
+    assert set(rep.summary["latency_refused"]) == {"glove", "pose", "camera"}, rep.summary
+    # with a rig calibration the offset method keeps its glove and pose latencies and
+    # refines the camera's per episode around the calibrated value
+    cal = tmp_path / "rig_calibration.json"
+    lat = {"glove": 13 * MS, "pose": 2 * MS, "camera": 50 * MS}
+    cal.write_text(json.dumps({"format": sync.FORMAT, "latency_ns": lat}))
+    crep = sync.align_session(sess.root, tmp_path / "calibrated", "offset", workers=1, progress=False, calibration=cal)
+    assert crep.summary["pooled_latency_ns"] is None and crep.done == ["ep0", "ep1"]
+    report = aligned.read_aligned(tmp_path / "calibrated" / "ep0")[1]
+    assert {s: report["offsets_ns"][s] for s in ("glove", "pose")} == {"glove": 13 * MS, "pose": 2 * MS}
+    cam = report["latency"]["camera"]
+    assert cam["prior_ms"] == 50.0 and abs(report["offsets_ns"]["camera"] - 50 * MS) <= sync.SyncConfig().refine_window_ns
     # the next stage reads these files: aligned -> denoised, with metrics from the truth
     from dexvitac_lib.process import denoise
 

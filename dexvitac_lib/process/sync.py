@@ -33,7 +33,9 @@ Two methods:
        camera rides on the wrist), chained through the pose's latency. An estimate is used
        only when its correlation peak is clear (``min_xcorr``), else the latency is 0.
        Device latencies are constants, so :func:`align_session` pools the accepted
-       estimates of all episodes (median) and aligns every episode with them;
+       estimates of all episodes (median) and aligns every episode with them - only
+       where at least 3 episodes' lags agree within a sample period of the stream
+       (:func:`pool_latencies`); a refused stream stays at 0, the reason in the summary;
     3. nearest-neighbour matching of the corrected stamps to the corrected anchors.
 
 Measured on data/sample (20 simulated episodes; sensor latencies tactile ~2, glove ~15,
@@ -46,7 +48,17 @@ tests/test_sync.py.
 A rig calibration (:mod:`.calibration`, ``align --calibration rig_calibration.json``)
 measures the latencies once per rig from a calibration routine; they go into
 ``SyncConfig.latency_ns``: ``paper`` then applies its rule to the host stamps minus the
-latencies, ``offset`` uses them instead of the cross-correlation estimates.
+latencies, ``offset`` uses them instead of the cross-correlation estimates, except the
+camera's, which it refines per episode within one camera period of the calibrated value
+(``SyncConfig.prior_ns``), keeping the calibration without a clear correlation peak.
+Measured on random rigs 11-15 (tests/benchmarks/test_bench_calibration.py, 32 px camera,
+2.5 s held-out pipetting episode): the camera-vs-wrist peaks inside the window are only
+0.03-0.10 (a threshold of ``min_xcorr`` 0.3 would keep the calibration on all five: p95
+4-12 ms, <= 8.3 ms on 1 of 5); accepting the in-window maximum (``refine_min_xcorr`` 0)
+gives p95 4-8 ms, <= 8.3 ms on 5 of 5. That threshold was chosen on these rigs. On rigs
+17-20, not looked at before (16's calibration is refused: its wrist stops are too
+inconsistent), the refinement finds an interior peak on 1 of 4 and there makes p95 worse
+(13 -> 14 ms); the others keep the calibration (p95 2-4 ms): no gain on fresh rigs.
 
 Both are vectorised (``numpy.searchsorted``; no Python loop per sample).
 
@@ -102,10 +114,30 @@ class SyncConfig:
             host stamps before the paper's rule; ``offset``: they replace the
             cross-correlation estimate. ``{}`` (default): ``paper`` uses the stamps as
             recorded, ``offset`` estimates all.
+        prior_ns: ``offset`` method - latencies (ns, relative to tactile) that are refined per
+            episode: the cross-correlation searches only within +/- ``refine_window_ns`` of
+            the prior and keeps the prior unless it finds a peak there (a maximum inside
+            the window, not at its edge, reaching ``refine_min_xcorr``). :func:`align_session`
+            puts a rig calibration's ``refine_streams`` here.
+        refine_window_ns: half-width of the refinement search (default one camera period:
+            a calibrated latency is right to within a frame, its per-episode drift is not).
+        refine_min_xcorr: smallest peak correlation accepted by the refinement. 0 by
+            default: the calibrated prior already confines the search to one period, the
+            job ``min_xcorr`` does for the blind +/- ``max_lag_ns`` search (rejecting
+            spurious peaks far away); image motion vs wrist speed correlates weakly
+            (0.03-0.10 on a short task episode) but its maximum near the prior still
+            locates the lag (see the module doc).
+        refine_streams: streams whose calibrated latency :func:`align_session` refines per
+            episode with the ``offset`` method (the camera: its latency varies by a few ms
+            from one recording to the next, more than the calibration's error).
         estimate_latency: ``offset`` method - estimate latencies at all (False: only the
             clock-line de-jittering).
         max_lag_ns: largest latency the cross-correlation searches (+/-).
         min_xcorr: smallest peak correlation coefficient accepted as a latency estimate.
+        pool_min_episodes: session pooling (:func:`pool_latencies`) - fewest episodes with
+            an accepted lag for a stream's latency to be pooled.
+        pool_max_iqr_periods: session pooling - largest interquartile range of the
+            accepted lags, in periods of the stream itself (see :func:`pool_latencies`).
         smooth_ns: moving-average window applied to event signals before differencing.
         latency_pairs: (stream, reference) cross-correlations, in order; a stream's
             latency = its lag behind the reference + the reference's latency.
@@ -114,9 +146,17 @@ class SyncConfig:
     tolerance_ns: dict[str, int] = field(default_factory=dict)
     default_tolerance_ns: int = _HALF_ANCHOR_NS
     latency_ns: dict[str, int] = field(default_factory=dict)
+    prior_ns: dict[str, int] = field(default_factory=dict)
+    refine_window_ns: int = int(round(1e9 / 60))
+    refine_min_xcorr: float = 0.0
+    refine_streams: tuple[str, ...] = ("camera",)
     estimate_latency: bool = True
     max_lag_ns: int = 100_000_000
     min_xcorr: float = 0.3
+    # 3: the fewest lags whose interquartile range says anything about their agreement
+    pool_min_episodes: int = 3
+    # one sample period: lags further apart than that disagree on which sample matches
+    pool_max_iqr_periods: float = 1.0
     smooth_ns: int = 20_000_000
     latency_pairs: tuple[tuple[str, str], ...] = (("glove", "tactile"), ("pose", "tactile"), ("camera", "pose"))
 
@@ -124,15 +164,18 @@ class SyncConfig:
         for pair in self.latency_pairs:
             if len(pair) != 2 or not set(pair) <= set(STREAMS) or pair[0] == ANCHOR:
                 raise ConfigError(f"SyncConfig: latency pair {pair} must be (stream, reference stream), stream != tactile")
-        for name in (*self.tolerance_ns, *self.latency_ns):
+        for name in (*self.tolerance_ns, *self.latency_ns, *self.prior_ns, *self.refine_streams):
             if name not in STREAMS:
                 raise ConfigError(f"SyncConfig: unknown stream '{name}' (streams: {sorted(STREAMS)})")
         if self.default_tolerance_ns <= 0 or any(v <= 0 for v in self.tolerance_ns.values()):
             raise ConfigError("SyncConfig: tolerances must be positive nanoseconds")
-        if self.max_lag_ns <= 0 or self.smooth_ns <= 0:
-            raise ConfigError("SyncConfig: max_lag_ns and smooth_ns must be positive")
-        if not 0.0 <= self.min_xcorr <= 1.0:
-            raise ConfigError(f"SyncConfig: min_xcorr must lie in [0, 1], got {self.min_xcorr}")
+        if self.max_lag_ns <= 0 or self.smooth_ns <= 0 or self.refine_window_ns <= 0:
+            raise ConfigError("SyncConfig: max_lag_ns, smooth_ns and refine_window_ns must be positive")
+        if self.pool_min_episodes < 1 or self.pool_max_iqr_periods <= 0:
+            raise ConfigError("SyncConfig: pool_min_episodes must be >= 1 and pool_max_iqr_periods > 0")
+        if not (0.0 <= self.min_xcorr <= 1.0 and 0.0 <= self.refine_min_xcorr <= 1.0):
+            raise ConfigError(f"SyncConfig: min_xcorr and refine_min_xcorr must lie in [0, 1], "
+                              f"got {self.min_xcorr}, {self.refine_min_xcorr}")
 
     def tolerance(self, stream: str) -> int:
         return int(self.tolerance_ns.get(stream, self.default_tolerance_ns))
@@ -347,23 +390,24 @@ def _on_grid(t_ns: np.ndarray, x: np.ndarray, grid: np.ndarray, smooth: int) -> 
     return np.gradient(y)
 
 
-def xcorr_lag(ref: np.ndarray, sig: np.ndarray, max_lag: int) -> tuple[float, float]:
-    """Lag (in grid samples) maximising corr(ref(t), sig(t + lag)), and that correlation.
+def xcorr_lag(ref: np.ndarray, sig: np.ndarray, max_lag: int, centre: int = 0) -> tuple[float, float]:
+    """Lag (in grid samples) maximising corr(ref(t), sig(t + lag)) over
+    ``centre +/- max_lag``, and that correlation.
 
     ``sig`` late by L samples relative to ``ref`` gives lag = +L. Sub-sample peak by
-    parabolic interpolation. Returns (0, 0) for a flat signal.
+    parabolic interpolation. Returns (centre, 0) for a flat signal.
     """
     a = ref - ref.mean()
     b = sig - sig.mean()
     na, nb = np.sqrt(a @ a), np.sqrt(b @ b)
     if na == 0 or nb == 0:
-        return 0.0, 0.0
+        return float(centre), 0.0
     # c[mid + k] = sum_t a[t] b[t + k], by FFT (numpy's: scipy.signal costs seconds to import)
     n = 1 << int(np.ceil(np.log2(a.size + b.size)))
     full = np.fft.irfft(np.fft.rfft(b, n) * np.conj(np.fft.rfft(a, n)), n)
     c = np.concatenate([full[n - (a.size - 1):], full[: b.size]]) / (na * nb)
     mid = a.size - 1
-    lo, hi = max(mid - max_lag, 0), min(mid + max_lag, c.size - 1)
+    lo, hi = max(mid + centre - max_lag, 0), min(mid + centre + max_lag, c.size - 1)
     k = lo + int(np.argmax(c[lo : hi + 1]))
     peak = float(c[k])
     frac = 0.0
@@ -450,7 +494,10 @@ def estimate_latencies(
     the de-jittered stamps, smoothed, differentiated) is added to the reference's own
     latency (tactile: 0). Streams in ``config.latency_ns`` keep that value (and serve
     as references with it). A lag is used only when its correlation peak reaches
-    ``min_xcorr`` inside +/- ``max_lag_ns``; else the stream keeps latency 0.
+    ``min_xcorr`` inside +/- ``max_lag_ns``; else the stream keeps latency 0. Streams in
+    ``config.prior_ns`` are searched only within +/- ``refine_window_ns`` of their prior
+    (threshold ``refine_min_xcorr``), which they keep without a peak there (diagnostics
+    then add "prior_ms").
 
     Args:
         episode: the episode (force, ergonomics, pose velocities, JPEG frames are read).
@@ -459,7 +506,7 @@ def estimate_latencies(
         offsets (stream -> ns) and diagnostics (stream -> {"reference", "lag_ms",
         "xcorr", "used"}).
     """
-    offsets = {s: int(config.latency_ns.get(s, 0)) for s in stamps}
+    offsets = {s: int(config.latency_ns.get(s, config.prior_ns.get(s, 0))) for s in stamps}
     diag: dict[str, dict[str, Any]] = {}
     pairs = [(s, r) for s, r in config.latency_pairs if s not in config.latency_ns]  # fixed ones stay
     need_cam = any(s == "camera" for s, _ in pairs)
@@ -481,10 +528,17 @@ def estimate_latencies(
         t_r = sig[key_r][0] - offsets.get(ref, 0)
         a = _on_grid(t_r, sig[key_r][1], grid, smooth)
         b = _on_grid(sig[key_s][0], sig[key_s][1], grid, smooth)
-        lag, peak = xcorr_lag(a, b, max_lag)
-        used = peak >= config.min_xcorr and abs(lag) < max_lag
+        if stream in config.prior_ns:  # refine around the prior: its lag behind the reference
+            centre = int(round((config.prior_ns[stream] - offsets.get(ref, 0)) / grid_ns))
+            half, floor = max(1, config.refine_window_ns // grid_ns), config.refine_min_xcorr
+        else:
+            centre, half, floor = 0, max_lag, config.min_xcorr
+        lag, peak = xcorr_lag(a, b, half, centre)
+        used = peak >= floor and peak > 0 and abs(lag - centre) < half  # a maximum at the edge is no peak
         diag[stream] = {"reference": ref, "lag_ms": round(lag * grid_ns / 1e6, 3), "xcorr": round(peak, 3),
                         "used": bool(used)}
+        if stream in config.prior_ns:
+            diag[stream]["prior_ms"] = round(config.prior_ns[stream] / 1e6, 3)
         if used:
             offsets[stream] = offsets.get(ref, 0) + int(round(lag * grid_ns))
     return offsets, diag
@@ -537,7 +591,7 @@ def align_offset(episode: Episode, config: SyncConfig | None = None, truth: pd.D
     for s, arr in episode.streams.items():
         if s in STREAMS and len(arr):
             fitted[s] = fit_clock(arr.host_ns, arr.device_ns, STREAMS[s].period_ns)
-    offsets: dict[str, int] = {s: 0 for s in (ANCHOR, *MATCHED)}
+    offsets: dict[str, int] = {s: int(config.prior_ns.get(s, 0)) for s in (ANCHOR, *MATCHED)}
     diag: dict[str, dict[str, float]] = {}
     if config.estimate_latency:
         est, diag = estimate_latencies(episode, fitted, config)
@@ -699,17 +753,48 @@ def _latency_job(args: tuple) -> dict[str, Any]:
         return {"episode_id": episode_id, "error": f"{exc.__class__.__name__}: {exc}"}
 
 
-def pool_latencies(diags: list[dict[str, dict[str, Any]]], pairs: tuple[tuple[str, str], ...]) -> dict[str, int]:
-    """Session latencies (ns) from per-episode diagnostics: per stream, the median of
-    the accepted lags, chained through the reference as in :func:`estimate_latencies`.
-    Device latencies are constant up to a small per-episode spread, so the median over a
-    session's episodes is far less noisy than one episode's estimate."""
+def pool_latencies(diags: list[dict[str, dict[str, Any]]], config: SyncConfig
+                   ) -> tuple[dict[str, int], dict[str, str]]:
+    """Session latencies (ns) from per-episode diagnostics, pooled only where the
+    episodes agree.
+
+    Per stream of ``config.latency_pairs`` (in order), the lags accepted per episode
+    (``used``) are pooled - their median, chained through the reference's pooled latency
+    as in :func:`estimate_latencies` - when there are at least ``pool_min_episodes`` of
+    them and their interquartile range is at most ``pool_max_iqr_periods`` of the
+    stream's own sample period. Otherwise the stream is refused, with the reason: a
+    correlation peak that passes ``min_xcorr`` can still sit at a wrong lag, and episodes
+    whose lags disagree by more than a sample period do not agree on which sample is the
+    matching one, so their median would pick one at random.
+
+    Args:
+        diags: per episode, stream -> {"lag_ms", "used", ...} (:func:`estimate_latencies`).
+        config: pairs and the pooling thresholds.
+    Returns:
+        (pooled stream -> ns, refused stream -> reason); streams with no accepted lag at
+        all are refused too; streams in ``config.latency_ns`` or ``prior_ns`` are skipped.
+    """
     out: dict[str, int] = {}
-    for stream, ref in pairs:
-        lags = [d[stream]["lag_ms"] for d in diags if d.get(stream, {}).get("used")]
-        if lags:
+    refused: dict[str, str] = {}
+    for stream, ref in config.latency_pairs:
+        if stream in config.latency_ns or stream in config.prior_ns:  # given, or refined per episode
+            continue
+        lags = np.array([d[stream]["lag_ms"] for d in diags if d.get(stream, {}).get("used")], np.float64)
+        bound_ms = config.pool_max_iqr_periods * STREAMS[stream].period_ns / 1e6
+        if lags.size == 0:
+            refused[stream] = f"no episode's correlation peak reached min_xcorr {config.min_xcorr}"
+            continue
+        iqr = float(np.subtract(*np.percentile(lags, [75, 25])))
+        if lags.size < config.pool_min_episodes:
+            refused[stream] = (f"only {lags.size} episode(s) with an accepted lag "
+                               f"(at least {config.pool_min_episodes} needed)")
+        elif iqr > bound_ms:
+            refused[stream] = (f"accepted lags disagree: {np.round(np.sort(lags), 1).tolist()} ms over "
+                               f"{lags.size} episodes, interquartile range {iqr:.1f} ms > {bound_ms:.1f} ms "
+                               f"({config.pool_max_iqr_periods:g} x the {stream} period)")
+        else:
             out[stream] = out.get(ref, 0) + int(round(float(np.median(lags)) * 1e6))
-    return out
+    return out, refused
 
 
 class AlignSummary(TypedDict, total=False):
@@ -718,6 +803,7 @@ class AlignSummary(TypedDict, total=False):
     method: str  # "paper" / "offset"
     session_dir: str
     pooled_latency_ns: dict[str, int] | None  # stream -> latency (ns) pooled over the session; None: not pooled
+    latency_refused: dict[str, str]  # stream -> why its latency was not pooled (it is then left at 0)
     calibration: str  # the rig_calibration.json used, when one was
 
 
@@ -737,11 +823,14 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         session_dir: folder with session.json; out_dir: output root; method: "paper" /
         "offset"; workers: processes (1 = in this process) or an Executor; progress: tqdm bars;
         pool: ``offset`` only - first estimate latencies on every episode, then align all
-        with the session medians (:func:`pool_latencies`); streams given in
-        ``config.latency_ns`` are kept as given.
+        with the session medians (:func:`pool_latencies`) where the episodes agree (a
+        refused stream stays at 0 in every episode; ``summary["latency_refused"]`` says
+        why); streams given in ``config.latency_ns`` are kept as given.
         calibration: a ``rig_calibration.json`` (:func:`load_latencies`):
         its latencies join ``config.latency_ns`` (those given there win) for either
-        method; None: the method as configured.
+        method, except that ``offset`` refines those of ``config.refine_streams`` per
+        episode around the calibrated value (``config.prior_ns``); None: the method as
+        configured.
     """
     from dataclasses import replace
 
@@ -751,25 +840,32 @@ def align_session(session_dir: str | Path, out_dir: str | Path, method: str = "p
         raise ConfigError(f"unknown alignment method '{method}' (choose from {sorted(METHODS)})")
     config = config or SyncConfig()
     if calibration is not None:
-        config = replace(config, latency_ns={**load_latencies(calibration), **config.latency_ns})
+        cal = {s: v for s, v in load_latencies(calibration).items() if s not in config.latency_ns}
+        # offset: the refine_streams' calibrated latencies are priors, refined per episode
+        prior = {s: v for s, v in cal.items() if method == "offset" and s in config.refine_streams}
+        config = replace(config, latency_ns={**{s: v for s, v in cal.items() if s not in prior}, **config.latency_ns},
+                         prior_ns={**prior, **config.prior_ns})
     sess = session_mod.load_session(session_dir)
     out = Path(out_dir)
     check_disjoint([sess.root], out, input_what="session")  # never write into the recording
     out.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, int] | None = None
-    to_estimate = [p for p in config.latency_pairs if p[0] not in config.latency_ns]
+    refused: dict[str, str] = {}
+    to_estimate = [p for p in config.latency_pairs if p[0] not in config.latency_ns and p[0] not in config.prior_ns]
     if method == "offset" and pool and config.estimate_latency and to_estimate:
         est = map_episodes(_latency_job, [(r.episode_id, str(sess.episode_dir(r)), config) for r in sess.episodes],
                            workers, "latency", progress, inputs=lambda j: [j[1]], outputs=[out],
                            lost=lambda j, why: {"episode_id": j[0], "error": why})
-        pooled = pool_latencies([e.get("latency", {}) for e in est], config.latency_pairs)
-        config = replace(config, latency_ns={**pooled, **config.latency_ns})
+        pooled, refused = pool_latencies([e.get("latency", {}) for e in est], config)
+        # a refused stream stays at 0 in every episode: its per-episode estimates are what was refused
+        config = replace(config, latency_ns={**{s: 0 for s in refused}, **pooled, **config.latency_ns})
     jobs = [(r.episode_id, str(sess.episode_dir(r)), str(out / r.episode_id), method, config, quality_config)
             for r in sess.episodes]
     results = map_episodes(_episode_job, jobs, workers, f"align ({method})", progress, inputs=lambda j: [j[1]],
                            outputs=[out], lost=lambda j, why: {"episode_id": j[0], "status": "error", "passed": False,
                                                                "reasons": [why]})
     summary: AlignSummary = {"method": method, "session_dir": str(session_dir), "pooled_latency_ns": pooled,
+                             **({"latency_refused": refused} if pooled is not None else {}),
                              **({} if calibration is None else {"calibration": str(calibration)})}
     report = StageReport(
         "align", done=[r["episode_id"] for r in results if r["status"] == "aligned" and r["passed"]],
