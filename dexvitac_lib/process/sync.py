@@ -53,12 +53,12 @@ camera's, which it refines per episode within one camera period of the calibrate
 (``SyncConfig.prior_ns``), keeping the calibration without a clear correlation peak.
 Measured on random rigs 11-15 (tests/benchmarks/test_bench_calibration.py, 32 px camera,
 2.5 s held-out pipetting episode): the camera-vs-wrist peaks inside the window are only
-0.03-0.10 (a threshold of ``min_xcorr`` 0.3 would keep the calibration on all five: p95
-4-12 ms, <= 8.3 ms on 1 of 5); accepting the in-window maximum (``refine_min_xcorr`` 0)
-gives p95 4-8 ms, <= 8.3 ms on 5 of 5. That threshold was chosen on these rigs. On rigs
-17-20, not looked at before (16's calibration is refused: its wrist stops are too
-inconsistent), the refinement finds an interior peak on 1 of 4 and there makes p95 worse
-(13 -> 14 ms); the others keep the calibration (p95 2-4 ms): no gain on fresh rigs.
+0.03-0.10, so at the default ``refine_min_xcorr`` (0.3, the offset method's own bar) the
+calibration is kept on all five (p95 4-12 ms, <= 8.3 ms on 1 of 5). Accepting the in-window
+maximum (``refine_min_xcorr`` 0) gave p95 4-8 ms (5 of 5) there, but that threshold was
+picked on those rigs: on rigs 17-20, not looked at before (16's calibration is refused: its
+wrist stops are too inconsistent), it found an interior peak on 1 of 4 and there made p95
+worse (13 -> 14 ms). Not validated, so it is not the default.
 
 Both are vectorised (``numpy.searchsorted``; no Python loop per sample).
 
@@ -121,12 +121,11 @@ class SyncConfig:
             puts a rig calibration's ``refine_streams`` here.
         refine_window_ns: half-width of the refinement search (default one camera period:
             a calibrated latency is right to within a frame, its per-episode drift is not).
-        refine_min_xcorr: smallest peak correlation accepted by the refinement. 0 by
-            default: the calibrated prior already confines the search to one period, the
-            job ``min_xcorr`` does for the blind +/- ``max_lag_ns`` search (rejecting
-            spurious peaks far away); image motion vs wrist speed correlates weakly
-            (0.03-0.10 on a short task episode) but its maximum near the prior still
-            locates the lag (see the module doc).
+        refine_min_xcorr: smallest peak correlation accepted by the refinement; default the
+            offset method's own ``min_xcorr`` bar (0.3). On short task episodes image motion vs
+            wrist speed correlates only 0.03-0.10, so the calibration is then kept; 0 (accept
+            the in-window maximum) helped on the rigs it was chosen on and not on fresh ones
+            (see the module doc).
         refine_streams: streams whose calibrated latency :func:`align_session` refines per
             episode with the ``offset`` method (the camera: its latency varies by a few ms
             from one recording to the next, more than the calibration's error).
@@ -148,7 +147,7 @@ class SyncConfig:
     latency_ns: dict[str, int] = field(default_factory=dict)
     prior_ns: dict[str, int] = field(default_factory=dict)
     refine_window_ns: int = int(round(1e9 / 60))
-    refine_min_xcorr: float = 0.0
+    refine_min_xcorr: float = 0.3
     refine_streams: tuple[str, ...] = ("camera",)
     estimate_latency: bool = True
     max_lag_ns: int = 100_000_000
