@@ -259,7 +259,15 @@ def test_collect_and_evaluate_on_ray_equal_the_local_pool(tmp_path, ray_cluster)
 
 @needs_ray
 def test_a_ray_worker_without_the_package_is_refused_clearly(tmp_path):
-    """A cluster whose workers cannot import dexvitac_lib (their PYTHONPATH points elsewhere)."""
+    """A cluster whose workers cannot import dexvitac_lib.
+
+    The workers' PYTHONPATH leads to a stand-in package that fails to import the way a missing one does: an
+    editable install (environment.txt's ``-e .``) would otherwise let every local worker find the real one.
+    """
+    stand_in = tmp_path / "elsewhere" / "dexvitac_lib"
+    stand_in.mkdir(parents=True)
+    (stand_in / "__init__.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'dexvitac_lib'\", name='dexvitac_lib')\n")
     script = tmp_path / "run.py"
     script.write_text(textwrap.dedent(f"""
         import logging, sys
