@@ -294,6 +294,9 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--out", type=Path, required=True, help="output root (<episode_id>/retargeted.parquet)")
     p.add_argument("--calibration", type=Path, default=None, help="R_c2b calibration JSON (default: the simulated rig's exact mount for simulated "
                         "episodes, else the arm's home pose)")
+    p.add_argument("--glove-calibration", type=Path, default=None, help="per-operator glove calibrations (JSON of "
+                        "bodies.glove.save_glove_calibrations; default: the simulated operators' prompted-pose "
+                        "calibration for simulated episodes, else nominal)")
     p.add_argument("--denoised", type=Path, default=None, help="output root of the denoise stage: contact-aware "
                         "retargeting where the human's pads touch (default: plain F_R)")
     p.add_argument("--workers", type=int, default=1, help="episodes retargeted in parallel")
@@ -308,11 +311,11 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
         expect_folder(args.aligned, "aligned")
         if args.session is not None:
             expect_folder(args.session, "session")
-        from dexvitac_lib.pipeline import simulated_glove_calibrations
+        from dexvitac_lib.sim.replay import sim_glove_calibration
 
         rep = retarget_session(args.aligned, args.session, args.robot, args.out, progress=True,
                                calibration=args.calibration or sim_mount_calibration, workers=args.workers,
-                               denoised_root=args.denoised, glove_calibrations=simulated_glove_calibrations(args.aligned))
+                               denoised_root=args.denoised, glove_calibration=args.glove_calibration or sim_glove_calibration)
         t = rep.summary["totals"]
         print(f"retargeted {len(rep.done)} episodes ({t['frames']} frames) to {args.robot}: "
               f"glove held {t['glove_held']}, pose held {t['pose_held']}, clamped {t['ee_clamped']}, "

@@ -219,29 +219,11 @@ def run_retarget(aligned: Path, out: Path, robot: str, workers: Any, progress: b
     from dexvitac_lib.retarget import stage
 
     kw = {} if config is None else {"config": config}
-    from dexvitac_lib.sim.replay import sim_mount_calibration
+    from dexvitac_lib.sim.replay import sim_glove_calibration, sim_mount_calibration
 
     return stage.retarget_aligned(aligned, out, robot=robot, workers=workers, progress=progress,
                                   calibration=sim_mount_calibration, denoised_root=denoised,
-                                  glove_calibrations=simulated_glove_calibrations(aligned), **kw)
-
-
-def simulated_glove_calibrations(aligned: Path) -> dict[str, Any]:
-    """Operator -> glove calibration fitted from a prompted-pose recording, for each operator
-    of a simulated session (``sim.sensors.prompted_calibration_recording``: the rig's
-    stand-in for the per-operator Manus calibration a real set-up records before the
-    demonstrations). Episodes of a real session have no ``sim_episode.json``: their
-    operators keep the nominal calibration (a real calibration recording is not read yet)."""
-    from dexvitac_lib.bodies.glove import fit_calibration
-    from dexvitac_lib.io.session import load_session
-    from dexvitac_lib.sim.sensors import prompted_calibration_recording
-
-    try:
-        sess = load_session(read_session_report(aligned).summary["session_dir"])
-    except (RecordingError, ConfigError, KeyError):
-        return {}
-    ops = sorted({r.operator for r in sess.episodes if (sess.episode_dir(r) / "sim_episode.json").exists()})
-    return {op: fit_calibration(*prompted_calibration_recording(op)) for op in ops}
+                                  glove_calibration=sim_glove_calibration, **kw)
 
 
 def process(session_dir: str | Path, out_dir: str | Path, robot: str = "inspire_xarm6", progress: bool = True, *,

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dexvitac_lib.io import bag
-from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.retarget import robot_names
 from dexvitac_lib.retarget.human import ergonomics_to_joints, f_h, frozen_frames, human_kinematics
 from dexvitac_lib.reports import StageReport
@@ -225,3 +225,45 @@ def test_cli_retargets_a_session(tmp_path):
     assert list(df.columns) == ISSUE_COLUMNS
     assert json.loads((tmp_path / "rt" / "demo_0000" / "retarget_report.json").read_text())["calibration"][
         "source"].startswith("robot home")
+
+
+def test_cli_uses_the_operators_glove_calibration_file(tmp_path):
+    """``retarget --glove-calibration FILE``: the operator's calibration from the file is inverted
+    (the hand moves against nominal), other operators stay nominal, and a bad file is named."""
+    from dexvitac_lib.__main__ import main
+    from dexvitac_lib.bodies.glove import load_glove_calibrations, save_glove_calibrations
+    from dexvitac_lib.io.session import EpisodeRecord, Session
+
+    _episode(tmp_path, [0.02, 0.0, 0.0], name="demo_0000", n_anchors=12)
+    sess = Session.create(tmp_path / "session")
+    sess.add(EpisodeRecord("demo_0000", "pipetting", "lab", "op1", T0, T0 + 1, 1e-9, "success", "demo_0000"))
+    sess.save()
+    (tmp_path / "aligned" / "session_report.json").write_text(json.dumps({"session_dir": str(tmp_path / "session")}))
+    cal = GloveCalibration.for_operator("someone else", offset_sd_deg=8.0)
+    f = save_glove_calibrations(tmp_path / "gloves.json", {"op1": cal})
+    assert load_glove_calibrations(f) == {"op1": cal}
+    hand = list(hand_columns("inspire_xarm6"))
+    runs = {}
+    for name, extra in (("nominal", []), ("file", ["--glove-calibration", str(f)])):
+        assert main(["retarget", str(tmp_path / "aligned"), "--robot", "inspire_xarm6",
+                     "--out", str(tmp_path / name), *extra]) == 0
+        runs[name] = pd.read_parquet(tmp_path / name / "demo_0000" / "retargeted.parquet")[hand].to_numpy()
+    assert np.abs(runs["file"] - runs["nominal"]).max() > 1e-3  # rad: the calibration was used
+    save_glove_calibrations(f, {"op2": cal})  # only another operator: op1 nominal again
+    assert main(["retarget", str(tmp_path / "aligned"), "--out", str(tmp_path / "other"), "--glove-calibration", str(f)]) == 0
+    np.testing.assert_array_equal(
+        pd.read_parquet(tmp_path / "other" / "demo_0000" / "retargeted.parquet")[hand].to_numpy(), runs["nominal"])
+    f.write_text('{"operators": {"op1": {"offset_deg": [1, 2]}}}')
+    with pytest.raises(RecordingError, match=r"gloves\.json.*unreadable.*KeyError"):
+        load_glove_calibrations(f)
+    assert main(["retarget", str(tmp_path / "aligned"), "--out", str(tmp_path / "bad"), "--glove-calibration", str(f)]) != 0
+
+
+def test_simulated_episodes_get_their_operators_prompted_calibration(tmp_path):
+    from dexvitac_lib.bodies.glove import fit_calibration
+    from dexvitac_lib.sim.replay import sim_glove_calibration
+    from dexvitac_lib.sim.sensors import prompted_calibration_recording
+
+    assert sim_glove_calibration(tmp_path, "op1") is None  # a real recording: nominal
+    (tmp_path / "sim_episode.json").write_text("{}")
+    assert sim_glove_calibration(tmp_path, "op1") == fit_calibration(*prompted_calibration_recording("op1"))

@@ -1,10 +1,14 @@
 """Glove calibration: how an operator's Manus readings relate to their true joint angles."""
 from __future__ import annotations
 
+import json
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
 import numpy as np
-from dexvitac_lib.errors import ConfigError
+from dexvitac_lib.errors import ConfigError, RecordingError
 from dexvitac_lib.io.streams import ERGONOMICS, ERGONOMICS_RANGE_DEG
 
 
@@ -99,3 +103,32 @@ def fit_calibration(readings_deg: np.ndarray, poses_rad: np.ndarray) -> GloveCal
         else:
             off[c] = float(np.mean(yc - xc))
     return GloveCalibration(tuple(float(v) for v in off), tuple(float(v) for v in np.clip(scale, 0.5, 1.5)))
+
+
+# ------------------------------------------------------------ calibration files
+def save_glove_calibrations(path: str | Path, calibrations: Mapping[str, GloveCalibration]) -> Path:
+    """Write operator -> calibration as JSON (``{"operators": {name: {"offset_deg": [20], "scale": [20]}}}``,
+    ERGONOMICS order), the file ``retarget --glove-calibration`` reads."""
+    doc = {"channels": list(ERGONOMICS),
+           "operators": {op: {"offset_deg": list(c.offset_deg), "scale": list(c.scale)}
+                         for op, c in sorted(calibrations.items())}}
+    path = Path(path)
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return path
+
+
+def load_glove_calibrations(path: str | Path) -> dict[str, GloveCalibration]:
+    """Read a file of :func:`save_glove_calibrations`.
+
+    Raises:
+        RecordingError: unreadable, not that format, or another channel order (the file is named).
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+        if doc.get("channels", list(ERGONOMICS)) != list(ERGONOMICS):
+            raise ValueError(f"channels {doc['channels']} are not the ERGONOMICS order")
+        return {str(op): GloveCalibration(tuple(map(float, c["offset_deg"])), tuple(map(float, c["scale"])))
+                for op, c in doc["operators"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, ConfigError) as exc:
+        raise RecordingError(path, f"glove calibration file unreadable ({exc.__class__.__name__}: {exc})") from None

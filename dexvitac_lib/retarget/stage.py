@@ -45,7 +45,7 @@ import json
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, TypedDict
+from typing import Any, Callable, Mapping, TypedDict
 
 import numpy as np
 import pandas as pd
@@ -66,7 +66,7 @@ from dexvitac_lib.retarget.ik import HUMAN_TO_ROBOT_R, HandRetargeter, IKConfig,
 from dexvitac_lib.bodies.robots import RobotConfig, get_robot
 from dexvitac_lib.safety import check_disjoint
 from dexvitac_lib.bodies.human_hand import HandParams, t265_mount_in_wrist
-from dexvitac_lib.bodies.glove import GloveCalibration
+from dexvitac_lib.bodies.glove import GloveCalibration, load_glove_calibrations
 
 RETARGETED_FILE = "retargeted.parquet"
 REPORT_FILE = "retarget_report.json"
@@ -129,6 +129,8 @@ class ArmCalibration:
 
 
 CalibrationProvider = Callable[..., "tuple[np.ndarray, np.ndarray, np.ndarray, str] | None"]
+#: ``(bag_dir, operator) -> GloveCalibration | None`` asked per episode (None: nominal).
+GloveCalibrationProvider = Callable[[Path, str], "GloveCalibration | None"]
 
 
 @lru_cache(maxsize=4)
@@ -513,7 +515,7 @@ class RetargetSummary(TypedDict):
 def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = None, robot: str = "inspire_xarm6",
                      out_dir: str | Path | None = None, progress: bool = True, *,
                      calibration: ArmCalibration | CalibrationProvider | str | Path | None = None,
-                     glove_calibrations: dict[str, GloveCalibration] | None = None,
+                     glove_calibration: GloveCalibrationProvider | Mapping[str, GloveCalibration] | str | Path | None = None,
                      config: RetargetConfig = RetargetConfig(), workers: int | Executor = 1,
                      denoised_root: str | Path | None = None) -> StageReport[RetargetSummary]:
     """Retarget every aligned episode of a session into ``out_dir/<episode_id>/``.
@@ -525,7 +527,11 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         robot: a robot name (ConfigError listing the valid ones). out_dir: output root.
         calibration: one calibration for every episode (file or object), a provider asked per
             episode, or None (home).
-        glove_calibrations: operator name -> glove calibration (others nominal).
+        glove_calibration: the operators' glove calibrations: a file of
+            :func:`~dexvitac_lib.bodies.glove.save_glove_calibrations`, a mapping operator ->
+            calibration (operators not in it: nominal), a provider asked per episode with
+            ``(bag_dir, operator)`` (the pipeline passes
+            :func:`dexvitac_lib.sim.replay.sim_glove_calibration`), or None (nominal).
         workers: episodes in parallel (processes; 1 = here) or an Executor.
         denoised_root: the denoise stage's output root (``<episode_id>/denoised.npz``) for
             contact-aware F_R (episodes without one: plain F_R); None = plain everywhere.
@@ -551,6 +557,10 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
     sess = load_session(session_dir)
     if isinstance(calibration, (str, Path)):
         calibration = ArmCalibration.load(calibration)
+    if isinstance(glove_calibration, (str, Path)):
+        glove_calibration = load_glove_calibrations(glove_calibration)
+    glove_for = (glove_calibration if callable(glove_calibration)
+                 else lambda _bag, op, cals=dict(glove_calibration or {}): cals.get(op))
     out = Path(out_dir)
     check_disjoint([root, sess.root], out)  # never write into what is read
     results: list[dict[str, Any]] = []
@@ -559,7 +569,7 @@ def retarget_session(aligned_root: str | Path, session_dir: str | Path | None = 
         a = root / rec.episode_id
         if (a / "aligned.parquet").exists():
             jobs.append((rec.episode_id, rec.task, a, sess.episode_dir(rec), robot, out / rec.episode_id, calibration,
-                         (glove_calibrations or {}).get(rec.operator), config,
+                         glove_for(sess.episode_dir(rec), rec.operator), config,
                          den if denoised_root is not None and (den := Path(denoised_root) / rec.episode_id).is_dir()
                          else None))
         else:

@@ -58,6 +58,8 @@ within ~58 deg at best (a grid over its actuator range), so the pinch loads its 
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import json
 import time
 from pathlib import Path
@@ -158,6 +160,25 @@ def sim_mount_calibration(bag_dir: str | Path, robot, p0: np.ndarray, R0: np.nda
     tracker0 = odom @ pose(p0, R0)
     return (odom[:3, :3], tracker0[:3, 3], Rotation.from_matrix(tracker0[:3, :3]).as_quat(),
             "simulated rig mount (scene rebuilt from sim_episode.json)")
+
+
+def sim_glove_calibration(bag_dir: str | Path, operator: str):
+    """The glove calibration of a simulated episode's operator, fitted from their prompted-pose
+    recording (``sim.sensors.prompted_calibration_recording``: the rig's stand-in for the
+    per-operator Manus calibration a real set-up records before the demonstrations), or None
+    for an episode without ``sim_episode.json`` (a real recording: nominal calibration unless
+    the stage is given a calibration file). A provider for ``retarget.stage`` (``glove_calibration=``)."""
+    if not (Path(bag_dir) / SIDECAR_FILE).exists():
+        return None
+    return _fitted_glove_calibration(operator)
+
+
+@lru_cache(maxsize=64)
+def _fitted_glove_calibration(operator: str):
+    from dexvitac_lib.bodies.glove import fit_calibration
+    from dexvitac_lib.sim.sensors import prompted_calibration_recording
+
+    return fit_calibration(*prompted_calibration_recording(operator))
 
 
 # ------------------------------------------------------------------- replay ----
