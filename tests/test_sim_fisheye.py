@@ -9,7 +9,7 @@ import pybullet as p
 import pytest
 
 from dexvitac_lib.errors import ConfigError
-from dexvitac_lib.sim import world
+from dexvitac_lib.sim import fisheye, world
 from dexvitac_lib.sim.fisheye import FisheyeCamera, project, unproject
 from dexvitac_lib.io.streams import FisheyeIntrinsics
 
@@ -102,3 +102,37 @@ def test_camera_config_errors():
         FisheyeCamera(face_size=4)
     with pytest.raises(ConfigError):
         FisheyeCamera(near_m=1.0, far_m=0.5)
+
+
+def test_culling_the_arm_meshes_changes_no_pixel():
+    """The robot's wrist camera hides the xArm's link meshes from the face renders they lie
+    outside: over arm postures that put links in and out of view the frames are identical to
+    rendering everything, and culling did hide links (so the check is not vacuous)."""
+    from dexvitac_lib.sim.env import EnvConfig, RobotEnv
+
+    env = RobotEnv(EnvConfig(task="insertion", camera_size=(64, 64)))
+    try:
+        env.reset(seed=1_000_000)
+        plat = env.platform
+        cam, c = plat._camera, env.client
+        culled = list(cam._culled)
+        assert len(culled) == 7  # base + 6 links, each one mesh of one colour
+        q0 = np.array([p.getJointState(plat.arm, j, physicsClientId=c)[0] for j in plat.joints])
+        rng = np.random.default_rng(0)
+        hidden = 0
+        for k in range(6):
+            q = q0 if k == 0 else np.clip(q0 + rng.normal(0.0, 0.3, q0.shape), plat.lower, plat.upper)
+            for j, v in zip(plat.joints, q):
+                p.resetJointState(plat.arm, j, v, physicsClientId=c)
+            pos, quat = plat.camera_pose()
+            cam._culled = culled
+            fast = cam.render(c, pos, quat)
+            hidden += int(cam._out_of_view(c, np.asarray(pos, float), fisheye._quat_to_matrix(np.asarray(quat))).sum())
+            cam._culled = []
+            np.testing.assert_array_equal(fast, cam.render(c, pos, quat))
+        cam._culled = culled
+        assert hidden > 0
+        # colours are restored after every frame
+        assert [v[7] for v in p.getVisualShapeData(plat.arm, physicsClientId=c)] == [l.rgba for l in culled]
+    finally:
+        env.close()

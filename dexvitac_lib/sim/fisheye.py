@@ -11,11 +11,19 @@ Everything geometric (which face each output pixel samples, where) is computed o
 camera; a frame then costs the face renders plus one remap. Only the part of each face
 that the fisheye image actually samples is rendered (an off-axis frustum), so the back
 face is never rendered and the side faces are rendered only near the front face.
+
+TinyRenderer transforms every triangle of the scene for every face it renders, so a
+detailed mesh costs time even when it is out of view (the xArm's link meshes: ~9 ms per face
+call of the ~10 ms). :meth:`FisheyeCamera.cull_meshes_of` registers a body whose mesh visuals
+are hidden from each face render whose window their bounding box lies wholly outside; such a
+shape covers no pixel of that face, so the frame is the same image, pixel for pixel (tested),
+for a fraction of the cost.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -108,6 +116,43 @@ class _FaceTile:
     row0: int  # top row of the tile in the atlas
 
 
+@dataclass(frozen=True, eq=False)
+class _CulledLink:
+    """A link whose mesh visuals may be hidden while out of view."""
+
+    client: int
+    body: int
+    link: int  # -1: the base
+    corners: np.ndarray  # (K, 3) m: the corners of its visuals' bounding boxes in the link's frame
+    rgba: tuple[float, float, float, float]
+
+
+def _mesh_vertices(path: str) -> np.ndarray | None:
+    """(V, 3) vertices of a binary/ASCII STL or an OBJ file, in its own units; None if unreadable."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    low = path.lower()
+    if low.endswith(".stl"):
+        if len(data) >= 84:
+            n = int(np.frombuffer(data, "<u4", 1, 80)[0])
+            if len(data) == 84 + 50 * n:  # binary: 12 floats + 2 bytes per triangle
+                tri = np.frombuffer(data, np.dtype([("f", "<f4", (12,)), ("a", "<u2")]), n, 84)["f"]
+                return tri[:, 3:].reshape(-1, 3).astype(float)
+        lines = data.decode("ascii", "replace").split("\n")
+        v = [ln.split()[1:4] for ln in lines if ln.strip().startswith("vertex")]
+    elif low.endswith(".obj"):
+        v = [ln.split()[1:4] for ln in data.decode("ascii", "replace").split("\n") if ln.startswith("v ")]
+    else:
+        return None
+    try:
+        out = np.asarray(v, float)
+    except ValueError:
+        return None
+    return out if out.ndim == 2 and out.shape[1] == 3 and len(out) else None
+
+
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     x, y, z, w = q
     return np.array([
@@ -154,6 +199,8 @@ class FisheyeCamera:
             raise ConfigError(f"FisheyeCamera: face_size must be >= 8 px, got {self.face_size}")
         max_theta = math.radians(fov_deg / 2.0) if fov_deg is not None else math.pi / 2.0
         self._build_maps(max_theta)
+        self._planes = self._tile_planes()
+        self._culled: list[_CulledLink] = []
 
     # ------------------------------------------------------------------ geometry (once)
     def _auto_face_size(self) -> int:
@@ -209,6 +256,71 @@ class FisheyeCamera:
         self._map1, self._map2 = cv2.convertMaps(self._map_x, self._map_y, cv2.CV_16SC2)
         self._inside = inside.reshape(h, w)
 
+    def _tile_planes(self) -> np.ndarray:
+        """(T, 6, 4) per rendered tile, its frustum's planes in the camera frame as unit normal
+        n and offset o: a point x is outside the window where n . x - o > 0."""
+        out = []
+        for t in self._tiles:
+            fwd, right, down = (np.asarray(v, float) for v in _FACES[t.face])
+            planes = [(right - t.a1 * fwd, 0.0), (t.a0 * fwd - right, 0.0), (down - t.b1 * fwd, 0.0),
+                      (t.b0 * fwd - down, 0.0), (-fwd, -self.near_m), (fwd, self.far_m)]
+            out.append([[*(n / np.linalg.norm(n)), o / np.linalg.norm(n)] for n, o in planes])
+        return np.asarray(out, float)
+
+    def cull_meshes_of(self, client: int, body: int) -> int:
+        """Hide ``body``'s mesh visuals in the frames where they are out of view (module doc).
+
+        Each link with mesh visuals of one colour is bounded by the corners of its meshes'
+        bounding boxes, placed both in the link frame and in its inertial frame (PyBullet
+        reports the visual origin relative to one of them; taking both keeps the test
+        conservative). Returns how many links are registered (links with primitive shapes,
+        several colours or an unreadable mesh are always drawn).
+        """
+        import pybullet as p
+
+        links: dict[int, list] = {}
+        for v in p.getVisualShapeData(body, physicsClientId=client):
+            links.setdefault(v[1], []).append(v)
+        box = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float)
+        added = 0
+        for link, shapes in links.items():
+            corners, colours = [], {tuple(v[7]) for v in shapes}
+            for v in shapes:
+                verts = _mesh_vertices(v[4].decode()) if v[2] == p.GEOM_MESH and v[4] else None
+                if verts is None:
+                    break
+                verts = verts * np.asarray(v[3], float)
+                lo, hi = verts.min(axis=0), verts.max(axis=0)
+                corners.append((lo + box * (hi - lo)) @ _quat_to_matrix(np.asarray(v[6], float)).T + np.asarray(v[5]))
+            else:
+                if len(colours) == 1:
+                    self._culled.append(_CulledLink(client, body, link, np.concatenate(corners),
+                                                    tuple(float(c) for c in colours.pop())))
+                    added += 1
+        return added
+
+    def _out_of_view(self, client: int, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """(T, L) bool: registered link l (of ``client``) lies wholly outside some plane of tile t's
+        frustum, so it covers no pixel of that tile."""
+        import pybullet as p
+
+        culled = [c for c in self._culled if c.client == client]
+        out = np.zeros((len(self._tiles), len(culled)), bool)
+        for i, c in enumerate(culled):
+            if c.link < 0:
+                com = p.getBasePositionAndOrientation(c.body, physicsClientId=client)
+                ipos, iquat = p.getDynamicsInfo(c.body, -1, physicsClientId=client)[3:5]
+                frames = [com, p.multiplyTransforms(*com, *p.invertTransform(ipos, iquat))]
+            else:
+                st = p.getLinkState(c.body, c.link, computeForwardKinematics=True, physicsClientId=client)
+                frames = [st[0:2], st[4:6]]
+            world = np.concatenate([c.corners @ _quat_to_matrix(np.asarray(q, float)).T + np.asarray(t, float)
+                                    for t, q in frames])
+            x = (world - pos) @ R  # (K, 3) camera frame
+            dist = np.einsum("tpk,nk->tpn", self._planes[:, :, :3], x) - self._planes[:, :, 3:]  # (T, 6, K)
+            out[:, i] = (dist > 0).all(axis=2).any(axis=1)
+        return out
+
     def _projection(self, tile: _FaceTile) -> list[float]:
         """OpenGL off-axis frustum for a face window (column-major, as PyBullet wants)."""
         n, fa = self.near_m, self.far_m
@@ -251,17 +363,36 @@ class FisheyeCamera:
         pos = np.asarray(pos, dtype=float)
         R = _quat_to_matrix(np.asarray(quat_xyzw, dtype=float))
         atlas = np.zeros(self._atlas_shape, dtype=np.uint8)
-        for tile in self._tiles:
-            fwd, _right, down = (R @ np.asarray(v, dtype=float) for v in _FACES[tile.face])
-            view = p.computeViewMatrix(pos.tolist(), (pos + fwd).tolist(), (-down).tolist(),
-                                       physicsClientId=client)
-            _, _, rgba, _, _ = p.getCameraImage(
-                tile.width, tile.height, viewMatrix=view, projectionMatrix=self._projection(tile),
-                renderer=p.ER_TINY_RENDERER, shadow=0, lightDirection=self.light_direction,
-                flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
-            img = np.asarray(rgba, dtype=np.uint8).reshape(tile.height, tile.width, 4)
-            atlas[tile.row0:tile.row0 + tile.height, :tile.width] = img[:, :, :3]
+        culled = [c for c in self._culled if c.client == client]
+        hide = self._out_of_view(client, pos, R) if culled else np.zeros((len(self._tiles), 0), bool)
+        shown = np.ones(len(culled), bool)
+
+        def show(want: np.ndarray) -> None:  # TinyRenderer skips a fully transparent shape entirely
+            for k in np.nonzero(want != shown)[0]:
+                c = culled[k]
+                p.changeVisualShape(c.body, c.link, rgbaColor=[*c.rgba[:3], c.rgba[3] if want[k] else 0.0],
+                                    physicsClientId=client)
+                shown[k] = want[k]
+
+        try:
+            for tile, hidden in zip(self._tiles, hide):
+                show(~hidden)
+                self._render_tile(client, pos, R, tile, atlas)
+        finally:
+            show(np.ones(len(culled), bool))
         out = cv2.remap(atlas, self._map1, self._map2, interpolation=cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         out[~self._inside] = 0
         return out
+
+    def _render_tile(self, client: int, pos: np.ndarray, R: np.ndarray, tile: _FaceTile, atlas: np.ndarray) -> None:
+        import pybullet as p
+
+        fwd, _right, down = (R @ np.asarray(v, dtype=float) for v in _FACES[tile.face])
+        view = p.computeViewMatrix(pos.tolist(), (pos + fwd).tolist(), (-down).tolist(), physicsClientId=client)
+        _, _, rgba, _, _ = p.getCameraImage(
+            tile.width, tile.height, viewMatrix=view, projectionMatrix=self._projection(tile),
+            renderer=p.ER_TINY_RENDERER, shadow=0, lightDirection=self.light_direction,
+            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+        img = np.asarray(rgba, dtype=np.uint8).reshape(tile.height, tile.width, 4)
+        atlas[tile.row0:tile.row0 + tile.height, :tile.width] = img[:, :, :3]

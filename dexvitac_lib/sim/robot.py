@@ -310,6 +310,7 @@ class RobotPlatform:
             from dexvitac_lib.sim.fisheye import FisheyeCamera
 
             self._camera = FisheyeCamera(camera)
+            self._camera.cull_meshes_of(c, self.arm)  # the arm's detailed meshes, mostly out of view
         self.board = TactileSensorModel(tactile or TactileSensorConfig(), rng or np.random.default_rng(0))
         self._ik = None
         self.t_ns = 0
