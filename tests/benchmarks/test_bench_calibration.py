@@ -4,7 +4,10 @@ alignment error (mean / p95 / max |error| ms) with the calibration, fixed and wi
 camera refined per episode around it (``SyncConfig.prior_ns``, as ``align --method offset
 --calibration`` does). Camera held-out p95 <= 8.3 ms, fixed -> refined: rigs 11-15
 1 -> 5 of 5 (the refinement's threshold was chosen on them), rigs 17-20 3 -> 3 of 4
-(worst 13 -> 14 ms; rig 16's calibration is refused).
+(worst 13 -> 14 ms; rig 16's calibration is refused). Each held-out row also gives the p95 of the
+same alignment with the *true* latencies: the floor that nearest-frame matching and the jitter
+leave (rigs 11-15: camera 6.0-8.0 ms, all <= 8.3; with the estimates 1 of 5), so what misses
+the target is the camera estimate's error (+0.8..+4.9 ms), not the matching.
 
 Run ``nice -n 10 python -m pytest tests/benchmarks/test_bench_calibration.py -m benchmarks -s``
 (``DEXVITAC_CAL_RIGS=11:16`` picks the rig seeds, ``DEXVITAC_CAL_CAMERA=32`` the camera
@@ -36,6 +39,7 @@ def test_latency_error_over_random_rigs():
     streams = ("glove", "pose") + (("camera",) if size else ())
     errors = {s: [] for s in streams}
     held = {s: [] for s in streams}
+    oracle = {s: [] for s in streams}  # held-out p95 with the true latencies
     refined = []  # camera held-out p95 with the calibration as a prior refined on the episode
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(a, b):
@@ -48,6 +52,10 @@ def test_latency_error_over_random_rigs():
             truth = calibration.true_latencies(root / "cal")
             ep, tr = read_episode(root / "held_out"), read_truth(root / "held_out")
             res = sync.align(ep, "offset", sync.SyncConfig(latency_ns=dict(doc["latency_ns"])), tr)
+            # the floor: the same alignment given the true latencies (nearest-frame matching and
+            # the transport jitter remain; no estimate can do better than this)
+            floor = sync.align(ep, "offset", sync.SyncConfig(latency_ns={k: int(v) for k, v in truth.items()
+                                                                         if k in streams}), tr).report
             if "camera" in streams:
                 lat = dict(doc["latency_ns"])
                 prior = sync.SyncConfig(latency_ns={k: v for k, v in lat.items() if k != "camera"},
@@ -61,8 +69,10 @@ def test_latency_error_over_random_rigs():
                 e = res.report["streams"][s]["abs_error_ms"]
                 errors[s].append(err)
                 held[s].append(e)
+                oracle[s].append(floor["streams"][s]["abs_error_ms"]["p95"])
                 line.append(f"{s} true {truth[s] / 1e6:6.1f} ms error {err:+5.2f} ms (n {st['n_events']:2d}), "
-                            f"held-out mean/p95/max {e['mean']:.1f}/{e['p95']:.1f}/{e['max']:.1f} ms;")
+                            f"held-out mean/p95/max {e['mean']:.1f}/{e['p95']:.1f}/{e['max']:.1f} ms "
+                            f"(p95 {oracle[s][-1]:.1f} with the true latencies);")
             if refined:
                 p95, d = refined[-1]
                 line.append(f"camera refined: peak {d['xcorr']:.2f} at {d['lag_ms']:+.1f} ms behind pose "
@@ -75,7 +85,8 @@ def test_latency_error_over_random_rigs():
         p95 = [h["p95"] for h in held[s]]
         print(f"  {s:7s} |error| median {np.median(err):.2f} max {err.max():.2f} "
               f"(within 2 ms on {int((err <= 2.0).sum())} of {err.size} rigs); held-out p95 max {max(p95):.1f} ms "
-              f"(<= {HALF_FRAME_MS:.1f} ms on {sum(p <= HALF_FRAME_MS for p in p95)} of {len(p95)} rigs)")
+              f"(<= {HALF_FRAME_MS:.1f} ms on {sum(p <= HALF_FRAME_MS for p in p95)} of {len(p95)} rigs; "
+              f"with the true latencies on {sum(p <= HALF_FRAME_MS for p in oracle[s])}, max {max(oracle[s]):.1f} ms)")
     if refined:
         p95 = [p for p, _ in refined]
         print(f"  camera refined per episode: held-out p95 max {max(p95):.1f} ms (<= {HALF_FRAME_MS:.1f} ms on "
