@@ -208,6 +208,8 @@ def _export(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset (once the new one is complete)")
     p.add_argument("--environment-state", action="store_true",
                    help="add a flat observation.environment_state (tactile + hand state) for LeRobot's own policies")
+    p.add_argument("--workers", type=int, default=2, help="episodes prepared in parallel (the video is written here)")
+    add_executor_options(p)
 
     def run(args: argparse.Namespace) -> int:
         from dexvitac_lib.dataset.export import export_lerobot
@@ -215,7 +217,7 @@ def _export(sub: argparse._SubParsersAction) -> Runner:
 
         expect_folder(args.processed, "processed")
         info = export_lerobot(args.processed, args.out, overwrite=args.overwrite, progress=True,
-                              environment_state=args.environment_state)
+                              environment_state=args.environment_state, workers=args.workers)
         print(f"exported {info['total_episodes']} episodes, {info['total_frames']} frames "
               f"({info['codebase_version']}, {info['fps']} fps) -> {args.out}")
         return 0

@@ -28,6 +28,9 @@ class RecordingError(DexViTacError):
         where = f"{self.path}" + (f" [stream '{stream}']" if stream else "")
         super().__init__(f"{where}: {problem}")
 
+    def __reduce__(self):  # rebuilt from its parts, so it crosses a process (a pool or Ray worker) intact
+        return self.__class__, (self.path, self.problem, self.stream)
+
 
 class ConfigError(DexViTacError, ValueError):
     """A configuration value is out of range or inconsistent."""

@@ -310,7 +310,7 @@ def _process_locked(session_dir: Path, out: Path, cfg: ProcessConfig, progress: 
     def export() -> StageReport:
         skip = {k: f"{STAGE_DIRS[s]}: {v}" for s in ("denoise", "retarget") for k, v in read_marker(d[s]).failed.items()}
         export_lerobot(out, d["export"], video=cfg.video, overwrite=True, progress=progress, robot_type=cfg.robot,
-                       exclude=skip)
+                       exclude=skip, workers=cfg.workers)
         return export_report(d["export"])
 
     plan: list[tuple[str, Callable[[], StageReport], dict[str, Any], tuple[Path, ...]]] = [

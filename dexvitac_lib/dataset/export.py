@@ -45,6 +45,13 @@ An anchor without a camera or glove match (``<NA>`` in aligned.parquet) takes th
 earlier matched message (the first matched one at the start of an episode); the counts
 go into ``meta/dexvitac.json``.
 
+Where the work runs: each episode is prepared by one job on the executor
+(:mod:`dexvitac_lib.parallel`, :func:`prepare_episode`): it loads and validates the episode,
+decodes its camera frames, computes its stats and stages its decoded frames and table in
+the temporary folder (on the target's file system, which every node must see); only a small
+report comes back. This process then writes the one video and the tables in session order,
+so the dataset is the same byte for byte whatever the executor.
+
 Safety: the target may not lie inside the session or a stage folder, nor contain the
 processed folder; task names and episode ids with ``..`` or path separators are refused; a
 NaN in any feature is refused naming the episode and the frame; the dataset is written in
@@ -66,8 +73,9 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dexvitac_lib.errors import ConfigError, RecordingError
+from dexvitac_lib.errors import ConfigError, DexViTacError, RecordingError
 from dexvitac_lib.io.features import (ACTION_LAYOUTS, EE_COLUMNS, ENV_STATE_KEY, FORCE_TARGET_COLUMNS, FORCE_TARGET_KEY, IMAGE_KEY)
+from dexvitac_lib.parallel import Executor, WorkerLost, iter_episodes
 from dexvitac_lib.reports import StageReport
 from dexvitac_lib.safety import check_owned
 from dexvitac_lib.io.streams import STRETCH_SPREAD, TACTILE_FRAME_HZ, TACTILE_SHAPE, stretch_spread
@@ -273,18 +281,9 @@ def passing_episodes(layout: ProcessedLayout) -> list[str]:
 
 
 def iter_export_episodes(layout: ProcessedLayout, exclude: Iterable[str] = ()) -> Iterator[EpisodeFrames]:
-    """The passing episodes of the session (minus ``exclude``), in session order."""
-    from dexvitac_lib.io.session import load_session
-
-    session = load_session(layout.session_dir)
-    keep = set(passing_episodes(layout)) - set(exclude)
-    hand_cols = robot_hand_columns(layout)
-    for rec in session.episodes:
-        if rec.episode_id in keep:
-            check_name(rec.episode_id, "episode id")
-            frames = load_episode_frames(layout, rec.episode_id, rec.task, session.episode_dir(rec), hand_cols)
-            frames.outcome = rec.outcome  # so a policy can be trained on successes only
-            yield frames
+    """The passing episodes of the session (minus ``exclude``), in session order, loaded here."""
+    for job in prepare_jobs(layout, Path(), exclude):
+        yield job.load()
 
 
 # =========================================================================== stats
@@ -433,15 +432,11 @@ class _VideoWriter:
         self._c.close()
 
 
-def _episode_tables(frames: EpisodeFrames, e: int, start: int, task_index: int,
-                    image_stats: dict[str, np.ndarray]) -> tuple[pa.Table, dict[str, dict[str, np.ndarray]], dict[str, Any]]:
-    """One episode's data rows, its stats and its meta/episodes row (v3.0 columns).
-
-    ``e``: its episode_index; ``start``: the global index of its first frame.
-    """
-    n = len(frames)
-    frame_index = np.arange(n, dtype=np.int64)
-    cols = {
+def _episode_columns(frames: EpisodeFrames) -> dict[str, pa.Array]:
+    """One episode's data columns up to ``frame_index`` (v3.0 columns): everything but the
+    dataset-wide ``episode_index``, ``index`` and ``task_index``, which :func:`_global_columns` adds."""
+    frame_index = np.arange(len(frames), dtype=np.int64)
+    return {
         "observation.tactile": _nested(frames.tactile),
         "observation.glove": _nested(frames.glove),
         "observation.state": _nested(frames.state),
@@ -450,16 +445,25 @@ def _episode_tables(frames: EpisodeFrames, e: int, start: int, task_index: int,
         **({ENV_STATE_KEY: _nested(frames.environment_state)} if frames.environment_state is not None else {}),
         "timestamp": pa.array((frame_index / FPS).astype(np.float32)),
         "frame_index": pa.array(frame_index),
-        "episode_index": pa.array(np.full(n, e, np.int64)),
-        "index": pa.array(start + frame_index),
-        "task_index": pa.array(np.full(n, task_index, np.int64)),
     }
-    stats = {k: feature_stats(v) for k, v in frames.features().items()}
-    stats[IMAGE_KEY] = image_stats
-    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
-        stats[key] = feature_stats(np.asarray(cols[key]))
+
+
+def _global_columns(table: pa.Table, stats: dict[str, dict[str, np.ndarray]], e: int, start: int,
+                    task_index: int) -> pa.Table:
+    """Append ``episode_index`` (``e``), ``index`` (from ``start``, the global index of the
+    episode's first frame) and ``task_index`` to an episode's table, and their stats to ``stats``."""
+    n = table.num_rows
+    for key, v in (("episode_index", np.full(n, e, np.int64)), ("index", start + np.arange(n, dtype=np.int64)),
+                   ("task_index", np.full(n, task_index, np.int64))):
+        table = table.append_column(key, pa.array(v))
+        stats[key] = feature_stats(v)
+    return table
+
+
+def _episode_row(e: int, task: str, n: int, start: int, stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """One episode's meta/episodes row (v3.0 columns, per-episode stats as stats/<feature>/<stat>)."""
     row: dict[str, Any] = {
-        "episode_index": e, "tasks": [frames.task], "length": n,
+        "episode_index": e, "tasks": [task], "length": n,
         "data/chunk_index": 0, "data/file_index": 0,
         "dataset_from_index": start, "dataset_to_index": start + n,
         f"videos/{IMAGE_KEY}/chunk_index": 0, f"videos/{IMAGE_KEY}/file_index": 0,
@@ -469,7 +473,130 @@ def _episode_tables(frames: EpisodeFrames, e: int, start: int, task_index: int,
     for key, st in stats.items():
         for name, v in st.items():
             row[f"stats/{key}/{name}"] = np.asarray(v).tolist()
-    return pa.table(cols), stats, row
+    return row
+
+
+# =========================================================================== per-episode preparation (on the executor)
+STAGING_DIR = ".staging"
+"""Inside the export's temporary folder: each episode's decoded frames and table, written by
+its job and read by the driver; removed before the dataset is renamed into place."""
+FRAMES_FILE = "frames.npy"  # (N, H, W, 3) uint8 RGB, the decoded camera frames
+TABLE_FILE = "table.arrow"  # Arrow IPC file: the columns of :func:`_episode_columns`
+
+
+@dataclass(frozen=True)
+class PrepareJob:
+    """One episode's preparation (small and picklable: paths and names; every path absolute,
+    as every node must see it at the same place).
+
+    Attributes: layout (absolute paths); episode_id, task, outcome (from session.json);
+    bag_dir: the episode's bag; hand_cols: the robot's hand columns; environment_state: add
+    the flat environment state; staging: the folder this job writes its files into.
+    """
+
+    layout: ProcessedLayout
+    episode_id: str
+    task: str
+    outcome: str | None
+    bag_dir: str
+    hand_cols: tuple[str, ...]
+    environment_state: bool
+    staging: str
+
+    def load(self) -> EpisodeFrames:
+        """The episode's frames (:func:`load_episode_frames`), with its outcome (and environment state)."""
+        frames = load_episode_frames(self.layout, self.episode_id, self.task, Path(self.bag_dir), self.hand_cols)
+        frames.outcome = self.outcome  # so a policy can be trained on successes only
+        if self.environment_state:
+            frames.add_environment_state()
+        return frames
+
+    def inputs(self) -> list[Path]:
+        """What the job reads (and the folder it writes), for the executor's locality check."""
+        return [Path(self.bag_dir), self.layout.aligned / self.episode_id, self.layout.denoised / self.episode_id,
+                self.layout.retargeted / self.episode_id, Path(self.staging).parent]
+
+
+def prepare_episode(job: PrepareJob) -> dict[str, Any]:
+    """On a worker: load and validate one episode, decode its camera frames, compute its
+    per-feature stats (images included) and stage its frames and table in ``job.staging``.
+
+    Returns the small report the driver assembles the dataset from: episode_id, task,
+    outcome, n (frames), state_names, action_names, filled, hw (the first frame's (H, W),
+    None without frames), shape_error ((frame, (H, W)) of the first frame whose size differs
+    from the first one's, else None), stats (feature -> min/max/mean/std/count), frames and
+    table (the staged files). A bad episode's error (RecordingError naming the file,
+    ConfigError) is returned as ``error``, so the driver raises the first in session order.
+    """
+    from dexvitac_lib.io import bag
+
+    try:
+        frames = job.load()
+    except DexViTacError as exc:
+        return {"episode_id": job.episode_id, "error": exc}
+    staging = Path(job.staging)
+    staging.mkdir(parents=True, exist_ok=True)
+    n = len(frames)
+    hw = shape_error = rgbs = None
+    img_stats = ImageStats()
+    for k, data in enumerate(frames.jpeg):
+        try:
+            rgb = bag.decode_jpeg(bytes(data))
+        except DexViTacError as exc:
+            return {"episode_id": job.episode_id, "error": exc}
+        if rgbs is None:
+            hw = tuple(rgb.shape[:2])
+            rgbs = np.lib.format.open_memmap(staging / FRAMES_FILE, mode="w+", dtype=np.uint8, shape=(n, *hw, 3))
+        if rgb.shape[:2] != hw:
+            shape_error = (k, tuple(rgb.shape[:2]))
+            break
+        rgbs[k] = rgb
+        img_stats.add(rgb)
+    if rgbs is not None:
+        rgbs.flush()
+        del rgbs
+    table = pa.table(_episode_columns(frames))
+    with pa.OSFile(str(staging / TABLE_FILE), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
+        w.write_table(table)
+    stats = {k: feature_stats(v) for k, v in frames.features().items()}
+    stats[IMAGE_KEY] = img_stats.result()
+    for key in ("timestamp", "frame_index"):
+        stats[key] = feature_stats(np.asarray(table[key]))
+    return {"episode_id": frames.episode_id, "task": frames.task, "outcome": frames.outcome, "n": n,
+            "state_names": frames.state_names, "action_names": frames.action_names, "filled": frames.filled,
+            "hw": hw, "shape_error": shape_error, "stats": stats,
+            "frames": str(staging / FRAMES_FILE), "table": str(staging / TABLE_FILE)}
+
+
+def _lost_episode(job: PrepareJob, why: str) -> dict[str, Any]:
+    return {"episode_id": job.episode_id, "lost": why}
+
+
+def _read_staged_table(path: str) -> pa.Table:
+    with pa.memory_map(path) as src:
+        return pa.ipc.open_file(src).read_all()
+
+
+def _absolute(layout: ProcessedLayout) -> ProcessedLayout:
+    """The layout with absolute paths (a worker's working folder may be another one)."""
+    ab = lambda p: Path(os.path.abspath(p))  # noqa: E731 - not resolved: error messages keep the user's names
+    return ProcessedLayout(ab(layout.root), ab(layout.session_dir), ab(layout.aligned), ab(layout.denoised),
+                           ab(layout.retargeted), layout.robot)
+
+
+def prepare_jobs(layout: ProcessedLayout, staging: Path, exclude: Iterable[str] = (),
+                 environment_state: bool = False) -> list[PrepareJob]:
+    """One :class:`PrepareJob` per passing episode of the session (minus ``exclude``), in
+    session order; episode k stages its files in ``staging/<k>`` (no episode name in a path)."""
+    from dexvitac_lib.io.session import load_session
+
+    session = load_session(layout.session_dir)
+    keep = set(passing_episodes(layout)) - set(exclude)
+    hand_cols = robot_hand_columns(layout)
+    ab = _absolute(layout)
+    recs = [rec for rec in session.episodes if rec.episode_id in keep]
+    return [PrepareJob(ab, rec.episode_id, rec.task, rec.outcome, os.path.abspath(session.episode_dir(rec)), hand_cols,
+                       environment_state, os.path.abspath(staging / f"{k:06d}")) for k, rec in enumerate(recs)]
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -492,7 +619,8 @@ def check_target(target: Path, layout: ProcessedLayout) -> None:
 
 def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoConfig | None = None,
                    overwrite: bool = False, progress: bool = False, robot_type: str | None = None,
-                   exclude: dict[str, str] | None = None, environment_state: bool = False) -> dict[str, Any]:
+                   exclude: dict[str, str] | None = None, environment_state: bool = False,
+                   workers: int | Executor = 1) -> dict[str, Any]:
     """Write the passing episodes of a processed folder as a LeRobotDataset v3.0 in ``out_dir``.
 
     Args:
@@ -504,15 +632,20 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
         (episode id -> reason, e.g. a later stage failed on it; kept in meta/dexvitac.json).
         environment_state: add the flat ``observation.environment_state`` (tactile + hand
         state, with stats) for LeRobot's own policies.
+        workers: where each episode is prepared (:func:`prepare_episode`: loaded, validated,
+        decoded, its stats computed, its frames and table staged in the temporary folder): a
+        process count (1: in this process) or a :class:`~dexvitac_lib.parallel.Executor`.
+        This process then writes the one video and the tables in session order, so the
+        dataset is the same byte for byte whatever ``workers``. A job whose worker dies is
+        run again (the Executor's ``retries``); if it dies every time, the export stops
+        with :class:`~dexvitac_lib.parallel.WorkerLost` naming the episode and writes nothing.
     Returns:
         the info.json dict (the stage's report: :func:`export_report`).
     Raises:
         ConfigError: unsafe target or names; RecordingError: bad inputs, NaN features,
-        no passing episode.
+        no passing episode (the first bad episode in session order); WorkerLost.
     """
     from tqdm.auto import tqdm
-
-    from dexvitac_lib.io import bag
 
     video = video or VideoConfig()
     layout = processed_layout(processed)
@@ -550,39 +683,44 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     features: dict[str, Any] | None = None
     state_names: list[str] | None = None
     start = 0
+    prepared = None
     try:
-        episodes = iter_export_episodes(layout, exclude)
-        for frames in tqdm(episodes, total=len(ids), desc="export", unit="episode", disable=not progress):
-            e = len(episodes_rows)
-            n = len(frames)
+        (tmp / STAGING_DIR).mkdir()
+        jobs = prepare_jobs(layout, tmp / STAGING_DIR, exclude, environment_state)
+        prepared = iter_episodes(prepare_episode, jobs, workers, lost=_lost_episode, inputs=PrepareJob.inputs,
+                                 outputs=[tmp])
+        for rep in tqdm(prepared, total=len(jobs), desc="export", unit="episode", disable=not progress):
+            if "lost" in rep:  # all or nothing: a dataset never silently lacks an episode
+                raise WorkerLost(f"export of episode {rep['episode_id']}: {rep['lost']}; nothing was exported "
+                                 "(export again)")
+            if "error" in rep:
+                raise rep["error"]
+            e, n, episode_id = len(episodes_rows), rep["n"], rep["episode_id"]
             if state_names is None:
-                state_names = frames.state_names
-            elif frames.state_names != state_names:
-                raise RecordingError(layout.retargeted / frames.episode_id, f"state columns {frames.state_names} "
+                state_names = rep["state_names"]
+            elif rep["state_names"] != state_names:
+                raise RecordingError(layout.retargeted / episode_id, f"state columns {rep['state_names']} "
                                      f"differ from the first episode's {state_names}")
-            task_index = tasks.setdefault(frames.task, len(tasks))
-            if environment_state:
-                frames.add_environment_state()
-            img_stats = ImageStats()
-            for k, data in enumerate(frames.jpeg):
-                rgb = bag.decode_jpeg(bytes(data))
+            task_index = tasks.setdefault(rep["task"], len(tasks))
+            if rep["hw"] is not None:
                 if writer is None:
                     video_path = tmp / VIDEO_PATH.format(video_key=IMAGE_KEY, chunk_index=0, file_index=0)
-                    writer = _VideoWriter(video_path, rgb.shape[:2], video)
-                    features = build_features(state_names, frames.action_names, rgb.shape[:2], video,
-                                              environment_state)
-                if rgb.shape[:2] != tuple(features[IMAGE_KEY]["shape"][:2]):
-                    raise RecordingError(frames.episode_id, f"camera frame {k} is {rgb.shape[:2]}, the dataset's video is "
-                                         f"{features[IMAGE_KEY]['shape'][:2]}", stream="camera")
-                writer.add(rgb)
-                img_stats.add(rgb)
-            table, stats, row = _episode_tables(frames, e, start, task_index, img_stats.result())
-            tables.append(table)
+                    writer = _VideoWriter(video_path, rep["hw"], video)
+                    features = build_features(state_names, rep["action_names"], rep["hw"], video, environment_state)
+                shape = features[IMAGE_KEY]["shape"][:2]
+                for k, hw in [(0, rep["hw"]), *([rep["shape_error"]] if rep["shape_error"] else [])]:
+                    if hw != tuple(shape):
+                        raise RecordingError(episode_id, f"camera frame {k} is {hw}, the dataset's video is {shape}",
+                                             stream="camera")
+                for rgb in np.load(rep["frames"], mmap_mode="r"):
+                    writer.add(np.ascontiguousarray(rgb))
+                os.unlink(rep["frames"])  # encoded: its disk space is free again
+            stats = rep["stats"]
+            tables.append(_global_columns(_read_staged_table(rep["table"]), stats, e, start, task_index))
             ep_stats.append(stats)
-            episodes_rows.append(row)
-            provenance["episodes"].append({"episode_index": e, "episode_id": frames.episode_id, "task": frames.task,
-                                           "outcome": frames.outcome, "length": n,
-                                           "filled": frames.filled})
+            episodes_rows.append(_episode_row(e, rep["task"], n, start, stats))
+            provenance["episodes"].append({"episode_index": e, "episode_id": episode_id, "task": rep["task"],
+                                           "outcome": rep["outcome"], "length": n, "filled": rep["filled"]})
             start += n
         if writer is None:
             raise RecordingError(layout.aligned, "no episode to export")
@@ -593,6 +731,8 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
         data_path = tmp / DATA_PATH.format(chunk_index=0, file_index=0)
         data_path.parent.mkdir(parents=True)
         pq.write_table(data, data_path)
+        del data, tables  # they map the staged tables
+        shutil.rmtree(tmp / STAGING_DIR)
         ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
         ep_path.parent.mkdir(parents=True)
         pd.DataFrame(episodes_rows).to_parquet(ep_path, index=False)
@@ -613,6 +753,8 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
         }
         (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
     except BaseException:
+        if prepared is not None:  # stop the jobs still running before their folder goes
+            prepared.close()
         if writer is not None:
             try:
                 writer.close()
