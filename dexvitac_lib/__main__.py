@@ -208,7 +208,7 @@ def _export(sub: argparse._SubParsersAction) -> Runner:
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset (once the new one is complete)")
     p.add_argument("--environment-state", action="store_true",
                    help="add a flat observation.environment_state (tactile + hand state) for LeRobot's own policies")
-    p.add_argument("--workers", type=int, default=2, help="episodes prepared in parallel (the video is written here)")
+    p.add_argument("--workers", type=int, default=2, help="episodes prepared in parallel (this process writes the video)")
     add_executor_options(p)
 
     def run(args: argparse.Namespace) -> int:

@@ -87,6 +87,83 @@ def test_executor_settings_are_validated():
     assert parallel.as_executor(3) == Executor(workers=3)
 
 
+# ------------------------------------------------------------------- the export's preparation
+# (before any test starts Ray: a pool worker forked after ray.init in this process hung once)
+@pytest.fixture(scope="module")
+def processed(tmp_path_factory):
+    """(processed folder, its export in this process): 3 synthetic episodes of 1.5 s."""
+    root = tmp_path_factory.mktemp("export")
+    proc = make_processed(root, episodes=3, duration_s=1.5, seed=5)
+    dx.export_lerobot(proc, root / "in_process", workers=1)
+    return proc, root / "in_process"
+
+
+def _leftovers(folder: Path) -> list[str]:
+    """Hidden entries (an export's temporary folder, its staging) left in ``folder``."""
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def test_the_export_is_the_same_byte_for_byte_on_a_process_pool(processed):
+    proc, ref = processed  # every export beside the reference: the provenance holds relative paths
+    dx.export_lerobot(proc, ref.parent / "pool", workers=Executor(workers=2))
+    assert tree(ref.parent / "pool", ref.parent) == tree(ref, ref.parent)
+    assert not _leftovers(ref.parent)
+
+
+def _kill_once_then_load(layout, episode_id, *args, **kw):
+    """dx.load_episode_frames, but the first attempt on the second episode SIGKILLs its worker."""
+    flag = layout.root.parent / f"killed-{episode_id}"
+    if episode_id == _SECOND[0] and (os.environ.get("KILL_ALWAYS") or not flag.exists()):
+        flag.touch()
+        os.kill(os.getpid(), 9)
+    return _LOAD(layout, episode_id, *args, **kw)
+
+
+_LOAD = dx.load_episode_frames
+_SECOND: list[str] = []
+
+
+def test_an_export_worker_killed_is_rerun_then_the_export_fails_naming_the_episode(processed, monkeypatch):
+    proc, ref = processed
+    _SECOND[:] = [dx.passing_episodes(dx.processed_layout(proc))[1]]
+    for f in proc.parent.glob("killed-*"):
+        f.unlink()
+    monkeypatch.setattr(dx, "load_episode_frames", _kill_once_then_load)  # the forked workers inherit it
+    dx.export_lerobot(proc, ref.parent / "rerun", workers=Executor(workers=2, retries=1))
+    assert (proc.parent / f"killed-{_SECOND[0]}").exists()  # it was killed, and rerun
+    assert tree(ref.parent / "rerun", ref.parent) == tree(ref, ref.parent)
+    monkeypatch.setenv("KILL_ALWAYS", "1")
+    with pytest.raises(parallel.WorkerLost, match=f"export of episode {_SECOND[0]}: worker process \\d+ on .* died "
+                                                  "\\(killed by SIGKILL.*gave up after 2 attempts; nothing was exported"):
+        dx.export_lerobot(proc, ref.parent / "lost", workers=Executor(workers=2, retries=1))
+    assert not (ref.parent / "lost").exists() and not _leftovers(ref.parent)  # all or nothing
+
+
+def test_a_bad_episode_file_fails_the_export_on_a_pool_as_in_process(tmp_path):
+    proc = make_processed(tmp_path, episodes=3, duration_s=1.5, seed=5)
+    ids = dx.passing_episodes(dx.processed_layout(proc))
+    for k in (1, 2):  # two damaged episodes: the first in session order is named
+        (proc / "retargeted" / ids[k] / dx.RETARGETED_FILE).write_bytes(b"not a parquet file")
+    errors = []
+    for workers in (1, Executor(workers=2)):
+        with pytest.raises(RecordingError) as exc:
+            dx.export_lerobot(proc, tmp_path / "ds", workers=workers)
+        errors.append(str(exc.value))
+    assert errors[0] == errors[1]
+    assert str(proc / "retargeted" / ids[1] / dx.RETARGETED_FILE) in errors[0] and "unreadable" in errors[0]
+    assert not (tmp_path / "ds").exists() and not _leftovers(tmp_path)
+
+
+def test_an_export_worker_that_cannot_see_a_bag_names_its_node_and_the_path(processed, tmp_path, monkeypatch):
+    proc, _ = processed
+    sess = load_session(dx.processed_layout(proc).session_dir)
+    bag = str(sess.episode_dir(sess.episodes[1]).resolve())
+    monkeypatch.setattr(parallel, "_worker_sees", lambda p: p != bag)  # forked workers inherit it
+    with pytest.raises(DataLocalityError, match=f"node {socket.gethostname()}: input {bag} not found"):
+        dx.export_lerobot(proc, tmp_path / "ds", workers=2)
+    assert not list(tmp_path.iterdir())
+
+
 # ------------------------------------------------------------------- faults
 def test_local_pool_retries_a_killed_worker_then_records_the_job_as_failed(tmp_path):
     """Job 1's worker is SIGKILLed once (retried, succeeds), job 2's on every attempt."""
@@ -169,88 +246,12 @@ def test_process_gives_the_same_outputs_on_both_backends(session, tmp_path, ray_
     assert not differ
 
 
-# ------------------------------------------------------------------- the export's preparation
-@pytest.fixture(scope="module")
-def processed(tmp_path_factory):
-    """(processed folder, its export in this process): 3 synthetic episodes of 1.5 s."""
-    root = tmp_path_factory.mktemp("export")
-    proc = make_processed(root, episodes=3, duration_s=1.5, seed=5)
-    dx.export_lerobot(proc, root / "in_process", workers=1)
-    return proc, root / "in_process"
-
-
-def _leftovers(folder: Path) -> list[str]:
-    """Hidden entries (an export's temporary folder, its staging) left in ``folder``."""
-    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
-
-
-def test_the_export_is_the_same_byte_for_byte_on_a_process_pool(processed):
-    proc, ref = processed  # every export beside the reference: the provenance holds relative paths
-    dx.export_lerobot(proc, ref.parent / "pool", workers=Executor(workers=2))
-    assert tree(ref.parent / "pool", ref.parent) == tree(ref, ref.parent)
-    assert not _leftovers(ref.parent)
-
-
 @needs_ray
 def test_the_export_is_the_same_byte_for_byte_on_ray(processed, ray_cluster):
     proc, ref = processed
     dx.export_lerobot(proc, ref.parent / "ray", workers=ray_cluster)
     assert tree(ref.parent / "ray", ref.parent) == tree(ref, ref.parent)
     assert not _leftovers(ref.parent)
-
-
-def _kill_once_then_load(layout, episode_id, *args, **kw):
-    """dx.load_episode_frames, but the first attempt on the second episode SIGKILLs its worker."""
-    flag = layout.root.parent / f"killed-{episode_id}"
-    if episode_id == _SECOND[0] and (os.environ.get("KILL_ALWAYS") or not flag.exists()):
-        flag.touch()
-        os.kill(os.getpid(), 9)
-    return _LOAD(layout, episode_id, *args, **kw)
-
-
-_LOAD = dx.load_episode_frames
-_SECOND: list[str] = []
-
-
-def test_an_export_worker_killed_is_rerun_then_the_export_fails_naming_the_episode(processed, monkeypatch):
-    proc, ref = processed
-    _SECOND[:] = [dx.passing_episodes(dx.processed_layout(proc))[1]]
-    for f in proc.parent.glob("killed-*"):
-        f.unlink()
-    monkeypatch.setattr(dx, "load_episode_frames", _kill_once_then_load)  # the forked workers inherit it
-    dx.export_lerobot(proc, ref.parent / "rerun", workers=Executor(workers=2, retries=1))
-    assert (proc.parent / f"killed-{_SECOND[0]}").exists()  # it was killed, and rerun
-    assert tree(ref.parent / "rerun", ref.parent) == tree(ref, ref.parent)
-    monkeypatch.setenv("KILL_ALWAYS", "1")
-    with pytest.raises(parallel.WorkerLost, match=f"export of episode {_SECOND[0]}: worker process \\d+ on .* died "
-                                                  "\\(killed by SIGKILL.*gave up after 2 attempts; nothing was exported"):
-        dx.export_lerobot(proc, ref.parent / "lost", workers=Executor(workers=2, retries=1))
-    assert not (ref.parent / "lost").exists() and not _leftovers(ref.parent)  # all or nothing
-
-
-def test_a_bad_episode_file_fails_the_export_on_a_pool_as_in_process(tmp_path):
-    proc = make_processed(tmp_path, episodes=3, duration_s=1.5, seed=5)
-    ids = dx.passing_episodes(dx.processed_layout(proc))
-    for k in (1, 2):  # two damaged episodes: the first in session order is named
-        (proc / "retargeted" / ids[k] / dx.RETARGETED_FILE).write_bytes(b"not a parquet file")
-    errors = []
-    for workers in (1, Executor(workers=2)):
-        with pytest.raises(RecordingError) as exc:
-            dx.export_lerobot(proc, tmp_path / "ds", workers=workers)
-        errors.append(str(exc.value))
-    assert errors[0] == errors[1]
-    assert str(proc / "retargeted" / ids[1] / dx.RETARGETED_FILE) in errors[0] and "unreadable" in errors[0]
-    assert not (tmp_path / "ds").exists() and not _leftovers(tmp_path)
-
-
-def test_an_export_worker_that_cannot_see_a_bag_names_its_node_and_the_path(processed, tmp_path, monkeypatch):
-    proc, _ = processed
-    sess = load_session(dx.processed_layout(proc).session_dir)
-    bag = str(sess.episode_dir(sess.episodes[1]).resolve())
-    monkeypatch.setattr(parallel, "_worker_sees", lambda p: p != bag)  # forked workers inherit it
-    with pytest.raises(DataLocalityError, match=f"node {socket.gethostname()}: input {bag} not found"):
-        dx.export_lerobot(proc, tmp_path / "ds", workers=2)
-    assert not list(tmp_path.iterdir())
 
 
 # ------------------------------------------------------------------- refusals
