@@ -687,8 +687,10 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
     try:
         (tmp / STAGING_DIR).mkdir()
         jobs = prepare_jobs(layout, tmp / STAGING_DIR, exclude, environment_state)
+        # spawned, not forked: the driver has used OpenCV's decoding threads (a forked child can
+        # inherit one of their locks held, and hang: seen in 2 of 4 runs of the pool test)
         prepared = iter_episodes(prepare_episode, jobs, workers, lost=_lost_episode, inputs=PrepareJob.inputs,
-                                 outputs=[tmp])
+                                 outputs=[tmp], start="spawn")
         for rep in tqdm(prepared, total=len(jobs), desc="export", unit="episode", disable=not progress):
             if "lost" in rep:  # all or nothing: a dataset never silently lacks an episode
                 raise WorkerLost(f"export of episode {rep['episode_id']}: {rep['lost']}; nothing was exported "
