@@ -26,6 +26,12 @@ Faults: a worker that dies mid-job (killed, out of memory, a node lost) gets its
 again up to ``retries`` times; after that the job gets the stage's failure record (the
 ``lost`` callback, with the reason) and the other jobs complete. An exception inside a job
 is not retried (it would happen again): it stops the map and is raised here.
+
+A worker's own settings: ``Executor.worker_setup`` is run once in each worker process (pool
+or Ray) before its first job. It is the one hook into the workers, which share nothing
+else with this process (a spawned pool worker or a Ray worker does not inherit a change
+made here at run time); the tests inject their faults through it
+(:mod:`dexvitac_lib.testing.workloads`).
 """
 from __future__ import annotations
 
@@ -72,12 +78,18 @@ class Executor:
         address: ray only: the cluster to join (``host:port``, ``ray://host:port``,
             ``auto``); None starts a local cluster.
         retries: how many more times a job whose worker died is run (>= 0).
+        worker_setup: None, or a picklable callable (a module-level function, or an
+            instance of a module-level class) called with no argument once in each worker
+            process before its first job, e.g. to configure logging there; not called
+            when the jobs run in this process (one worker or one job). An exception in it
+            fails each job of that worker, as an exception in the job would.
     """
 
     backend: str = "local"
     workers: int = 2
     address: str | None = None
     retries: int = 1
+    worker_setup: Callable[[], None] | None = None
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -88,6 +100,8 @@ class Executor:
             raise ConfigError(f"retries must be an integer >= 0, got {self.retries!r}")
         if self.address is not None and self.backend != "ray":
             raise ConfigError(f"a cluster address ({self.address}) needs --backend ray")
+        if self.worker_setup is not None and not callable(self.worker_setup):
+            raise ConfigError(f"worker_setup must be callable or None, got {self.worker_setup!r}")
         if self.backend == "ray":
             _import_ray()
 
@@ -186,6 +200,17 @@ def _run_one(fn: Callable[[Any], Any], job: Any, paths: Sequence[str]) -> tuple[
         return "err", exc
 
 
+_SETUPS_RUN: list[Any] = []  # in a worker: the worker_setup hooks this process has run
+
+
+def _setup_once(setup: Callable[[], None] | None) -> None:
+    """Run an Executor's ``worker_setup`` in this worker unless it already ran here (a Ray
+    worker process runs many tasks, each with its own unpickled copy: compared by value)."""
+    if setup is not None and setup not in _SETUPS_RUN:
+        setup()
+        _SETUPS_RUN.append(setup)
+
+
 def _die_with_parent(parent_pid: int) -> None:
     """Worker start: SIGKILL this worker when its parent dies (Linux; elsewhere a no-op)."""
     if not sys.platform.startswith("linux"):
@@ -196,16 +221,21 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _local_worker(conn, parent_pid: int, fn: Callable[[Any], Any]) -> None:
+def _local_worker(conn, parent_pid: int, fn: Callable[[Any], Any], setup: Callable[[], None] | None) -> None:
     """A pool process: runs the jobs it is sent until it receives None."""
     _die_with_parent(parent_pid)
     _single_threaded()
+    try:
+        _setup_once(setup)
+        failed = None
+    except Exception as exc:  # noqa: BLE001 - every job of this worker reports it
+        failed = exc
     while True:
         msg = conn.recv()
         if msg is None:
             return
         job, paths = msg
-        out = _run_one(fn, job, paths)
+        out = ("err", failed) if failed is not None else _run_one(fn, job, paths)
         try:
             conn.send(out)
         except Exception as exc:  # noqa: BLE001 - an unpicklable result or exception
@@ -233,7 +263,7 @@ def _local(fn, jobs, paths, ex: Executor, lost, start: str | None) -> Iterator[t
 
     def launch() -> None:
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_local_worker, args=(child, os.getpid(), fn), daemon=True)
+        proc = ctx.Process(target=_local_worker, args=(child, os.getpid(), fn, ex.worker_setup), daemon=True)
         proc.start()
         child.close()
         procs.append(proc)
@@ -353,9 +383,14 @@ def ray_connect(ex: Executor):
     return ray
 
 
-def _ray_task(fn: Callable[[Any], Any], job: Any, paths: Sequence[str]) -> tuple[str, Any]:
+def _ray_task(fn: Callable[[Any], Any], job: Any, paths: Sequence[str],
+              setup: Callable[[], None] | None) -> tuple[str, Any]:
     """A Ray task: one job, as a local pool worker runs it."""
     _single_threaded()
+    try:
+        _setup_once(setup)
+    except Exception as exc:  # noqa: BLE001 - sent to the driver, which raises it
+        return "err", exc
     return _run_one(fn, job, paths)
 
 
@@ -371,7 +406,7 @@ def _ray(fn, jobs, paths, ex: Executor, lost) -> Iterator[tuple[int, Any]]:
     def submit() -> None:
         while todo and len(pending) < ex.workers:
             i = todo.popleft()
-            pending[task.remote(fn_ref, jobs[i], paths[i])] = i
+            pending[task.remote(fn_ref, jobs[i], paths[i], ex.worker_setup)] = i
 
     try:
         submit()

@@ -23,7 +23,7 @@ from dexvitac_lib.io.session import load_session
 from dexvitac_lib.parallel import DataLocalityError, Executor, WorkerLost, map_episodes
 from dexvitac_lib.process import sync
 from dexvitac_lib.safety import LOCK_FILE
-from dexvitac_lib.testing.workloads import kill_worker, lost_record
+from dexvitac_lib.testing.workloads import HidePaths, KillInside, kill_worker, lost_record, no_op
 
 try:
     import ray  # noqa: F401
@@ -85,6 +85,15 @@ def test_executor_settings_are_validated():
     with pytest.raises(ConfigError, match="workers must be an integer >= 1, got 0"):
         pipeline.ProcessConfig(workers=0)
     assert parallel.as_executor(3) == Executor(workers=3)
+    with pytest.raises(ConfigError, match="worker_setup must be callable"):
+        Executor(worker_setup="dexvitac_lib.testing.workloads:HidePaths")
+
+
+def test_a_worker_setup_that_fails_fails_the_jobs_of_its_worker(tmp_path):
+    broken = KillInside("dexvitac_lib.no_such_module", "f", "1", str(tmp_path / "count"))
+    with pytest.raises(ModuleNotFoundError, match="dexvitac_lib.no_such_module"):
+        map_episodes(no_op, [1, 2], Executor(workers=2, worker_setup=broken), "t", progress=False)
+    assert map_episodes(no_op, [1], Executor(workers=2, worker_setup=broken), "t", progress=False) == [1]  # here: not run
 
 
 # ------------------------------------------------------------------- the export's preparation
@@ -110,32 +119,26 @@ def test_the_export_is_the_same_byte_for_byte_on_a_process_pool(processed):
     assert not _leftovers(ref.parent)
 
 
-def _kill_once_then_load(layout, episode_id, *args, **kw):
-    """dx.load_episode_frames, but the first attempt on the second episode SIGKILLs its worker."""
-    flag = layout.root.parent / f"killed-{episode_id}"
-    if episode_id == _SECOND[0] and (os.environ.get("KILL_ALWAYS") or not flag.exists()):
-        flag.touch()
-        os.kill(os.getpid(), 9)
-    return _LOAD(layout, episode_id, *args, **kw)
-
-
-_LOAD = dx.load_episode_frames
-_SECOND: list[str] = []
-
-
-def test_an_export_worker_killed_is_rerun_then_the_export_fails_naming_the_episode(processed, monkeypatch):
+def test_an_export_worker_killed_is_rerun_then_the_export_fails_naming_the_episode(processed):
+    """The export's pool is spawned (it shares nothing with this process): the fault reaches
+    its workers as their setup, which kills the worker loading the second episode."""
     proc, ref = processed
-    _SECOND[:] = [dx.passing_episodes(dx.processed_layout(proc))[1]]
-    for f in proc.parent.glob("killed-*"):
-        f.unlink()
-    monkeypatch.setattr(dx, "load_episode_frames", _kill_once_then_load)  # the forked workers inherit it
-    dx.export_lerobot(proc, ref.parent / "rerun", workers=Executor(workers=2, retries=1))
-    assert (proc.parent / f"killed-{_SECOND[0]}").exists()  # it was killed, and rerun
+    second = dx.passing_episodes(dx.processed_layout(proc))[1]
+    count = ref.parent / "load-attempts"
+
+    def kill(kills: int) -> Executor:
+        count.unlink(missing_ok=True)
+        return Executor(workers=2, retries=1, worker_setup=KillInside(
+            "dexvitac_lib.dataset.export", "load_episode_frames", second, str(count), kills))
+
+    dx.export_lerobot(proc, ref.parent / "rerun", workers=kill(1))
+    assert count.read_text() == "2"  # killed once, and rerun
     assert tree(ref.parent / "rerun", ref.parent) == tree(ref, ref.parent)
-    monkeypatch.setenv("KILL_ALWAYS", "1")
-    with pytest.raises(parallel.WorkerLost, match=f"export of episode {_SECOND[0]}: worker process \\d+ on .* died "
+    with pytest.raises(parallel.WorkerLost, match=f"export of episode {second}: worker process \\d+ on .* died "
                                                   "\\(killed by SIGKILL.*gave up after 2 attempts; nothing was exported"):
-        dx.export_lerobot(proc, ref.parent / "lost", workers=Executor(workers=2, retries=1))
+        dx.export_lerobot(proc, ref.parent / "lost", workers=kill(9))
+    assert count.read_text() == "2"  # both attempts were killed
+    count.unlink()
     assert not (ref.parent / "lost").exists() and not _leftovers(ref.parent)  # all or nothing
 
 
@@ -154,13 +157,12 @@ def test_a_bad_episode_file_fails_the_export_on_a_pool_as_in_process(tmp_path):
     assert not (tmp_path / "ds").exists() and not _leftovers(tmp_path)
 
 
-def test_an_export_worker_that_cannot_see_a_bag_names_its_node_and_the_path(processed, tmp_path, monkeypatch):
+def test_an_export_worker_that_cannot_see_a_bag_names_its_node_and_the_path(processed, tmp_path):
     proc, _ = processed
     sess = load_session(dx.processed_layout(proc).session_dir)
     bag = str(sess.episode_dir(sess.episodes[1]).resolve())
-    monkeypatch.setattr(parallel, "_worker_sees", lambda p: p != bag)  # forked workers inherit it
     with pytest.raises(DataLocalityError, match=f"node {socket.gethostname()}: input {bag} not found"):
-        dx.export_lerobot(proc, tmp_path / "ds", workers=2)
+        dx.export_lerobot(proc, tmp_path / "ds", workers=Executor(workers=2, worker_setup=HidePaths((bag,))))
     assert not list(tmp_path.iterdir())
 
 

@@ -13,10 +13,23 @@ Two modules, one concern each; this one gathers their public API:
 """
 from __future__ import annotations
 
+import importlib
+from typing import Any
+
 from dexvitac_lib.dataset.export import VideoConfig, check_complete, export_lerobot
 from dexvitac_lib.process.layout import processed_layout
-from dexvitac_lib.dataset.loader import (ChunkDataset, FeatureCache, LoaderConfig, read_episodes, read_frames, read_info, read_stats, split_episodes)
-from dexvitac_lib.dataset.normalize import Normalizer
+
+# the loader's and the normalizer's names are imported on first use: they need torch, which the
+# export (and each of its spawned workers, which import this package) would load for nothing (about 3 s)
+_LAZY = {**dict.fromkeys(("ChunkDataset", "FeatureCache", "LoaderConfig", "read_episodes", "read_frames", "read_info",
+                          "read_stats", "split_episodes"), "loader"), "Normalizer": "normalize"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"dexvitac_lib.dataset.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = ["ChunkDataset", "FeatureCache", "LoaderConfig", "Normalizer", "VideoConfig", "check_complete", "export_lerobot",
            "processed_layout", "read_episodes", "read_frames", "read_info", "read_stats", "split_episodes"]
