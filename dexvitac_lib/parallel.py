@@ -1,9 +1,9 @@
 """Per-episode work on a local process pool or a Ray cluster, in order, with a progress bar.
 
-Every per-episode stage (align, denoise, retarget, replay, collect, evaluate) maps one
-picklable job per episode through :func:`map_episodes` (or :func:`iter_episodes`, which
-yields the results in job order as they come). Where the jobs run is an
-:class:`Executor`:
+Every per-episode stage (align, denoise, retarget, the export's preparation, replay,
+collect, evaluate) maps one picklable job per episode through :func:`map_episodes` (or
+:func:`iter_episodes`, which yields the results in job order as they come). Where the jobs
+run is an :class:`Executor`:
 
 - ``local`` (the default): worker processes on this machine, fed one job at a time. One
   worker (or one job) runs in this process, which keeps tracebacks and debuggers simple.
@@ -28,10 +28,9 @@ again up to ``retries`` times; after that the job gets the stage's failure recor
 is not retried (it would happen again): it stops the map and is raised here.
 
 A worker's own settings: ``Executor.worker_setup`` is run once in each worker process (pool
-or Ray) before its first job. It is the one hook into the workers, which share nothing
-else with this process (a spawned pool worker or a Ray worker does not inherit a change
-made here at run time); the tests inject their faults through it
-(:mod:`dexvitac_lib.testing.workloads`).
+or Ray) before its first job. It is the one hook into the workers: a spawned pool worker
+(the export's) or a Ray worker does not inherit a change made in this process at run time.
+The tests inject their faults through it (:mod:`dexvitac_lib.testing.workloads`).
 """
 from __future__ import annotations
 

@@ -97,7 +97,6 @@ def test_a_worker_setup_that_fails_fails_the_jobs_of_its_worker(tmp_path):
 
 
 # ------------------------------------------------------------------- the export's preparation
-# (before any test starts Ray: a pool worker forked after ray.init in this process hung once)
 @pytest.fixture(scope="module")
 def processed(tmp_path_factory):
     """(processed folder, its export in this process): 3 synthetic episodes of 1.5 s."""

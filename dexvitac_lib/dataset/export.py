@@ -50,7 +50,8 @@ Where the work runs: each episode is prepared by one job on the executor
 decodes its camera frames, computes its stats and stages its decoded frames and table in
 the temporary folder (on the target's file system, which every node must see); only a small
 report comes back. This process then writes the one video and the tables in session order,
-so the dataset is the same byte for byte whatever the executor.
+so the dataset is the same byte for byte whatever the executor. A local pool's workers are
+spawned, not forked, so they share no state with this process (see :func:`export_lerobot`).
 
 Safety: the target may not lie inside the session or a stage folder, nor contain the
 processed folder; task names and episode ids with ``..`` or path separators are refused; a
