@@ -640,6 +640,10 @@ def export_lerobot(processed: str | Path, out_dir: str | Path, *, video: VideoCo
         dataset is the same byte for byte whatever ``workers``. A job whose worker dies is
         run again (the Executor's ``retries``); if it dies every time, the export stops
         with :class:`~dexvitac_lib.parallel.WorkerLost` naming the episode and writes nothing.
+        A local pool is spawned, not forked (a child forked after this process has decoded
+        frames with OpenCV can inherit one of its threads' locks held, and hang), so a
+        script that calls this with more than one worker needs an
+        ``if __name__ == "__main__":`` guard.
     Returns:
         the info.json dict (the stage's report: :func:`export_report`).
     Raises:
