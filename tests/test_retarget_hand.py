@@ -9,6 +9,7 @@ from dexvitac_lib.bodies.allegro import build_allegro_spec
 from dexvitac_lib.bodies.handmodel import (MIN_SOLVER_ITERATIONS, PAD_AREA_M2, PAD_SIZE_M, HandKinematics, SimHand, urdf_text)
 from dexvitac_lib.retarget.ik import HUMAN_TO_ROBOT_R, HandRetargeter, IKConfig, human_to_robot_targets, scale_targets
 from dexvitac_lib.bodies.inspire import build_inspire_spec
+from dexvitac_lib.bodies.pinch import pad_pairs, pinch_feasibility
 
 SPECS = {"inspire": build_inspire_spec, "allegro": build_allegro_spec}
 
@@ -115,7 +116,9 @@ def test_couplings_hold_in_physics_under_load(client, tmp_path):
                 worst = max(worst, np.abs(hand.coupling_error()).max())
         sag = max(sag, np.abs(hand.actuators() - a).max())
     assert worst < 0.01
-    assert sag > 1e-3  # the load is real: it pushes the actuators off their targets
+    # the load is real: it pushes the actuators off their targets (up to 2.9e-4 rad with the
+    # vendor thumb geometry; without the load every actuator holds its target within 1e-5)
+    assert sag > 1e-4
 
 
 def test_couplings_hold_in_a_squeezed_pinch(client, tmp_path):
@@ -253,3 +256,20 @@ def test_only_f_r_changes_between_hands():
     res = HandRetargeter(alg).retarget(scale_targets(tips[:, keep], ins.hand_length_m, alg))
     assert res.actuators.shape == (30, 16)
     assert np.median(res.tip_err_mm) < 15  # a different hand, near the same (scaled) fingertips
+
+
+def test_inspire_thumb_pad_meets_the_index_pad():
+    """The vendor thumb chain lets the thumb pad touch the index pad (centres < 5 mm) with
+    the pad normals > 75 deg apart (82 deg on the default grid; the earlier grid-picked
+    thumb reached 66 deg); the measure refuses a pinch it cannot define."""
+    spec = build_inspire_spec()
+    r = pinch_feasibility(spec, "index", steps=15)
+    assert r.min_distance_mm < 5.0 and r.distance_at_best_mm <= r.within_mm
+    assert 75.0 < r.best_angle_deg <= 180.0
+    kin = HandKinematics(spec)
+    d, ang = pad_pairs(kin, np.array([r.actuators_at_best]), "index")
+    assert d[0] * 1e3 == pytest.approx(r.distance_at_best_mm) and ang[0] == pytest.approx(r.best_angle_deg)
+    with pytest.raises(ConfigError, match="pinch needs"):
+        pinch_feasibility(spec, "thumb")
+    with pytest.raises(ConfigError, match="no actuator"):
+        pinch_feasibility(build_allegro_spec(), "index")
