@@ -12,7 +12,7 @@ from dexvitac_lib.sim.tasks import TASKS
 from dexvitac_lib.sim.tasks.base import CAMERA_POSITION_ERROR_M, CAMERA_SIZE_ERROR_M
 from dexvitac_lib.sim.tasks.necessity import demo_episode, pixel_change
 
-NEEDS_TOUCH = {"pipetting": 0, "erasing": 0, "fruit": 0, "insertion": 0}
+NEEDS_TOUCH = {"pipetting": 10, "erasing": 0, "fruit": 0, "insertion": 0}
 """task -> a seed on which the touch demonstrator succeeds and the blind one fails."""
 
 

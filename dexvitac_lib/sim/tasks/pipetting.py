@@ -19,7 +19,7 @@ import numpy as np
 import pybullet as p
 
 from dexvitac_lib.bodies.human_hand import HandParams
-from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, min_jerk, pinch_prediction, quat_from_euler, series)
+from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, min_jerk, pad_corners, pinch_prediction, quat_from_euler, series)
 
 BULB_WIDTH_M = 0.024       # rest distance between the jaw plates' centres
 JAW_HALF = (0.009, 0.003, 0.011)  # jaw plate half extents (x along, y thickness, z height)
@@ -30,6 +30,16 @@ JAW_DAMPING_N_S_M = 3.0
 BULB_HEIGHT_M = 0.16       # bulb centre above the table
 STIFFNESS_RANGE_N_M = (450.0, 1400.0)
 """Per-jaw stiffness range, N/m (uniform): 2-4.5 N over 1.5-9 mm, a soft pipette bulb."""
+SQUEEZE_GAIN_M_PER_N_S = 0.008
+"""How fast the person's closure creeps per newton of felt shortfall. Closing the pads by
+u compresses each jaw by u/2, so the stiffest bulb (1400 N/m a jaw, in series with the
+pads) answers ~650 N/m of closure; with the reaction delay (80 ms) and the finger's lag
+(~20 ms) a loop with a 60 deg phase margin (a squeeze that settles without overshooting
+the window) crosses over at <= 0.52 rad / 0.1 s = 5.2 rad/s: gain <= 5.2 / 650 m/(N s).
+The softest bulb (~220 N/m of closure) then settles with a ~0.6 s time constant."""
+ANCHOR_S = 0.2
+"""How long the grip takes to steady the hand after contact (s): about the squeeze's
+first rise to a holding force (see ``Pipetting._steadied``)."""
 PAD_PRESS_STIFFNESS_N_M = 4 * HandParams().pad_stiffness
 """A fingertip pad pressed flat on a jaw plate: four manifold points of the pad's contact
 stiffness each (N/m)."""
@@ -162,18 +172,27 @@ class Pipetting(Task):
         seen rising in the barrel (squeezing a little harder if it does not), let go and
         withdraw."""
         rng, op, T = self.rng, self.operator, self.duration_s
-        self._pose = PinchPose(PinchFamily.for_hand(hand, ("index",)))
+        # the narrow family: the default one (facing pads first) cannot close this hand's
+        # pads below 29 mm between their centres (22 mm at the corners), about the rest
+        # width of the bulb (30 mm), so the squeeze ran out of closure after 2-3 mm of
+        # jaw travel; the narrow one reaches every separation down to 5 mm with the pads
+        # within 18 deg of facing, as a person's pinch closes fully
+        self._pose = PinchPose(PinchFamily.for_hand(hand, ("index",), narrow=True))
         self._axis = -self.jaw_axis_world()
         self._forward = np.array([0.35, 0.0, -1.0])  # fingers down onto the bulb
         outer = BULB_WIDTH_M + 2 * JAW_HALF[1]
         s_open = outer + 0.02 * (1.0 + op.aperture) * rng.uniform(0.8, 1.2)
-        self._squeeze = Squeeze(s_open, close_speed_m_s=0.015 * op.speed, gain_m_per_n_s=0.02, rate_m_s=0.03,
-                                max_squeeze_m=0.05)
+        self._squeeze = Squeeze(s_open, close_speed_m_s=0.015 * op.speed, gain_m_per_n_s=SQUEEZE_GAIN_M_PER_N_S,
+                                rate_m_s=0.03, max_squeeze_m=0.05)
         # the remembered squeeze ("gently, about 3 N") with the person's own bias
         self._target_n = 3.1 * op.force_scale * (1.0 + rng.normal(0.0, op.force_noise))
         self._ramp_s = rng.uniform(0.5, 0.9) / op.speed
         self._hold_s = rng.uniform(2.5, 3.5)  # patience before giving up
-        self._aim = self.bulb_pos + rng.normal(0.0, op.aim_error_m, 3) * [1.0, 0.5, 1.0]
+        # the person puts the pulp that will touch on the bulb: the pads meet the jaws with
+        # their inner (fingertip-side) edges, not their centres, so aim those edges at the
+        # jaw plates' middle, clear of the plates' rims
+        aim = self.bulb_pos - self._contact_offset(hand, outer)
+        self._aim = aim + rng.normal(0.0, op.aim_error_m, 3) * [1.0, 0.5, 1.0]
         self._start = self._aim + np.array([-0.04, 0.0, 0.12]) + rng.normal(0, 0.01, 3)
         self._t_reach = 0.22 * T
         self._t_release: float | None = None
@@ -183,6 +202,21 @@ class Pipetting(Task):
         self._k_model = series(0.5 * sum(STIFFNESS_RANGE_N_M), PAD_PRESS_STIFFNESS_N_M)
         self._init_cmd = self._pose.command(self._start, self._axis, self._forward, s_open)
         hand.reset(pos=self._init_cmd.wrist_pos, quat=self._init_cmd.wrist_quat, q=self._init_cmd.joints)
+
+    def _contact_offset(self, hand, s: float) -> np.ndarray:
+        """(3,) m, world: from the pinch midpoint (between the pads' centres) to the middle
+        of the pads' innermost edges (what first touches a body between them) in the
+        posture for separation ``s``, across the squeeze axis only (along it the squeeze
+        centres itself). Moves the hand (plan resets it afterwards)."""
+        cmd = self._pose.command(np.zeros(3), self._axis, self._forward, s)
+        hand.reset(pos=cmd.wrist_pos, quat=cmd.wrist_quat, q=cmd.joints)
+        edges = []
+        for finger, sign in (("thumb", 1.0), ("index", -1.0)):
+            c = pad_corners(hand, finger)
+            depth = sign * (c @ self._axis)  # how far each corner reaches towards the other pad
+            edges.append(c[depth >= depth.max() - 1e-3].mean(axis=0))
+        off = 0.5 * (edges[0] + edges[1])
+        return off - (off @ self._axis) * self._axis
 
     def predicted_touch(self, hand) -> np.ndarray:
         return pinch_prediction(hand, self._axis, self._width_seen, self._k_model)
@@ -218,5 +252,26 @@ class Pipetting(Task):
                 back = min(1.0, (t_s - self._t_release) / max(T - self._t_release - 0.3, 0.3))
                 where = self._aim + min_jerk(back) * (self._start - self._aim)
         s = sq.step(t_s, float(touch[0]), float(touch[1]), target_n)
-        where = where + sq.offset * self._axis + self._tremor(t_s)
+        where = where + sq.offset * self._axis + self._steadied(t_s, self._tremor(t_s))
         return self._pose.command(where, self._axis, self._forward, s)
+
+    def _steadied(self, t_s: float, wobble: np.ndarray) -> np.ndarray:
+        """The wrist's wobble while the fingers pinch the bulb: across the squeeze axis it
+        fades out over ``ANCHOR_S`` after contact and back in over ``ANCHOR_S`` after
+        letting go; along the axis it stays (the relaxed wrist's centring takes it up).
+        A pinch of a fixed object anchors the hand: the arm's slow drift (its endpoint
+        stiffness is a few hundred N/m) is held by the grip's friction (mu x squeeze, a
+        few N), whereas the simulated wrist is a stiff position source that would drag
+        the stuck pads across the jaws and, through the fingers' joints, load and unload
+        the bulb (measured on seed 16, a brisk operator: at a nearly steady closure the
+        squeeze swung between 2.0 and 5.4 N and spilled; without the cross-axis wobble it
+        settled at 3.1 N; along the axis alone it did not matter)."""
+        sq = self._squeeze
+        if sq.state == "squeezing":
+            w = max(0.0, 1.0 - (t_s - sq.contact_t) / ANCHOR_S)
+        elif self._t_release is not None:
+            w = min(1.0, (t_s - self._t_release) / ANCHOR_S)
+        else:
+            w = 1.0
+        along = (wobble @ self._axis) * self._axis
+        return along + w * (wobble - along)
