@@ -19,7 +19,7 @@ import numpy as np
 import pybullet as p
 
 from dexvitac_lib.bodies.human_hand import HandParams
-from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, min_jerk, pad_corners, pinch_prediction, quat_from_euler, series)
+from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, min_jerk, pinch_prediction, quat_from_euler, series)
 
 BULB_WIDTH_M = 0.024       # rest distance between the jaw plates' centres
 JAW_HALF = (0.009, 0.003, 0.011)  # jaw plate half extents (x along, y thickness, z height)
@@ -188,11 +188,7 @@ class Pipetting(Task):
         self._target_n = 3.1 * op.force_scale * (1.0 + rng.normal(0.0, op.force_noise))
         self._ramp_s = rng.uniform(0.5, 0.9) / op.speed
         self._hold_s = rng.uniform(2.5, 3.5)  # patience before giving up
-        # the person puts the pulp that will touch on the bulb: the pads meet the jaws with
-        # their inner (fingertip-side) edges, not their centres, so aim those edges at the
-        # jaw plates' middle, clear of the plates' rims
-        aim = self.bulb_pos - self._contact_offset(hand, outer)
-        self._aim = aim + rng.normal(0.0, op.aim_error_m, 3) * [1.0, 0.5, 1.0]
+        self._aim = self.bulb_pos + rng.normal(0.0, op.aim_error_m, 3) * [1.0, 0.5, 1.0]
         self._start = self._aim + np.array([-0.04, 0.0, 0.12]) + rng.normal(0, 0.01, 3)
         self._t_reach = 0.22 * T
         self._t_release: float | None = None
@@ -202,21 +198,6 @@ class Pipetting(Task):
         self._k_model = series(0.5 * sum(STIFFNESS_RANGE_N_M), PAD_PRESS_STIFFNESS_N_M)
         self._init_cmd = self._pose.command(self._start, self._axis, self._forward, s_open)
         hand.reset(pos=self._init_cmd.wrist_pos, quat=self._init_cmd.wrist_quat, q=self._init_cmd.joints)
-
-    def _contact_offset(self, hand, s: float) -> np.ndarray:
-        """(3,) m, world: from the pinch midpoint (between the pads' centres) to the middle
-        of the pads' innermost edges (what first touches a body between them) in the
-        posture for separation ``s``, across the squeeze axis only (along it the squeeze
-        centres itself). Moves the hand (plan resets it afterwards)."""
-        cmd = self._pose.command(np.zeros(3), self._axis, self._forward, s)
-        hand.reset(pos=cmd.wrist_pos, quat=cmd.wrist_quat, q=cmd.joints)
-        edges = []
-        for finger, sign in (("thumb", 1.0), ("index", -1.0)):
-            c = pad_corners(hand, finger)
-            depth = sign * (c @ self._axis)  # how far each corner reaches towards the other pad
-            edges.append(c[depth >= depth.max() - 1e-3].mean(axis=0))
-        off = 0.5 * (edges[0] + edges[1])
-        return off - (off @ self._axis) * self._axis
 
     def predicted_touch(self, hand) -> np.ndarray:
         return pinch_prediction(hand, self._axis, self._width_seen, self._k_model)
