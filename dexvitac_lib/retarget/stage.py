@@ -5,9 +5,10 @@ Per anchor (tactile frame) of an aligned episode (``sync.py``'s ``aligned.parque
 - hand: the glove message ``glove_index`` -> F_H (:mod:`.human`: joint angles, pad
   centres in the wrist frame) -> F_R (:class:`.ik.HandRetargeter`, targets scaled by
   robot / human hand length) -> actuator angles; with the episode's denoised tactile,
-  contact-aware F_R (:mod:`.contact`) on the frames where the human's pads touch, whose
-  wrist offset joins the arm's target below (the report's ``contact_alignment``: robot vs
-  human pads on contact frames, and ``wrist_offset_mm``);
+  contact-aware F_R (:mod:`.contact`) on the frames where the human's pads touch and on
+  their approach, whose wrist offset joins the arm's target below (the report's
+  ``contact_alignment``: robot vs human pads on contact frames, ``wrist_offset_mm`` and
+  ``max_step``, the alignment's largest change in one frame);
 - arm: the T265 message ``pose_index``, relative to the first anchor's pose, -> Eq. 2-3
   (:func:`.arm.incremental_ee_poses`, frame-consistent form unless ``literal_eq3``) for
   the tracker frame, composed with the fixed tracker -> flange transform (the T265 sits
@@ -60,7 +61,7 @@ from dexvitac_lib.process.sync import SESSION_REPORT_FILE, read_session_report
 from dexvitac_lib.reports import StageReport
 from dexvitac_lib.bodies.arm_ik import ArmIK
 from dexvitac_lib.retarget.arm import incremental_ee_poses
-from dexvitac_lib.retarget.contact import ContactConfig, ContactRetargeter, alignment_errors, contact_weights
+from dexvitac_lib.retarget.contact import ContactConfig, ContactRetargeter, alignment_errors, contact_schedule
 from dexvitac_lib.retarget.human import f_h, frozen_frames
 from dexvitac_lib.retarget.ik import HUMAN_TO_ROBOT_R, HandRetargeter, IKConfig, human_to_robot_targets
 from dexvitac_lib.bodies.robots import RobotConfig, get_robot
@@ -164,7 +165,8 @@ class RetargetConfig:
     ik_starts: start configurations tried (home + seeded random); preview_stride: every
     how many frames each start is previewed over the trajectory.
     contact: contact-aware F_R (:mod:`.contact`) on the frames where the human's pads
-    touch (needs the episode's denoised tactile), or None for plain F_R everywhere.
+    touch and their approach (needs the episode's denoised tactile), or None for plain F_R
+    everywhere.
     """
 
     human: HandParams = field(default_factory=HandParams)
@@ -290,12 +292,15 @@ class Retargeter:
             pick = [FINGERS.index(f) for f in self.spec.fingers]
             unscaled = human.tips[:, pick] @ HUMAN_TO_ROBOT_R.T
             normals = human.normals[:, pick] @ HUMAN_TO_ROBOT_R.T
-            weight = contact_weights(force[:, pick], (np.asarray(t_anchor_ns) - t_anchor_ns[0]) / 1e9, self.config.contact)
+            t_s = (np.asarray(t_anchor_ns) - t_anchor_ns[0]) / 1e9
+            touching = force[:, pick] > self.config.contact.contact_n
+            plan = contact_schedule(force[:, pick], t_s, self.config.contact)
             free = targets.copy()
             bad = ~np.isfinite(free).all(axis=(1, 2))
             unscaled[bad], normals[bad] = np.nan, np.nan
             self.contact.reset(hand.actuators[0])
-            contact = self.contact.retarget(free, unscaled, normals, weight, hand.actuators)
+            contact = self.contact.retarget(free, plan.gather(unscaled), plan.gather(normals), plan.weight,
+                                            hand.actuators, t_s=t_s, open_m=plan.open_m)
             actuators, offset = contact.actuators, contact.offset_m
 
         R = Rotation.from_quat(quat).as_matrix()
@@ -354,9 +359,14 @@ class Retargeter:
             "contact_aware": contact is not None,
         }
         if contact is not None:
-            after = alignment_errors(self.contact.kin, actuators, offset, unscaled, normals, contact.weight >= 0.999)
-            report.update(contact_frames=int((contact.weight >= 0.999).any(axis=1).sum()),
+            after = alignment_errors(self.contact.kin, actuators, offset, unscaled, normals, touching)
+            report.update(contact_frames=int(touching.any(axis=1).sum()),
                           wrist_offset_mm=stats(1e3 * np.linalg.norm(offset, axis=1)),
+                          # the largest change in one frame: hand actuators (deg) and wrist offset (mm)
+                          max_step={"actuator_deg": round(float(np.degrees(np.abs(np.diff(actuators, axis=0))).max(
+                                        initial=0.0)), 3),
+                                    "offset_mm": round(float(1e3 * np.linalg.norm(np.diff(offset, axis=0), axis=1).max(
+                                        initial=0.0)), 3)},
                           contact_alignment={k: stats(v) for k, v in after.items()})
         return df, report
 
