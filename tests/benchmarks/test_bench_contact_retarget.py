@@ -9,8 +9,13 @@ Run:  python -m pytest tests/benchmarks/test_bench_contact_retarget.py -m benchm
 ``BENCH_BEFORE`` / ``BENCH_AFTER``: processed folders (``aligned/``, ``denoised/``,
 ``retargeted/``) retargeted with plain F_R and nominal glove calibration (before) and with
 the pipeline's default (after: contact-aware, prompted-pose calibration). Without them
-both are made from ``data/sample`` (slow: two retargetings). ``BENCH_EPISODES`` limits
-the episodes (default: the human's successes).
+both are made from ``data/sample`` (slow: two retargetings). ``BENCH_ALSO``: more
+retargetings to compare, ``name=folder`` comma-separated (e.g. an older contact-aware F_R).
+``BENCH_EPISODES`` limits the episodes (default: the human's successes).
+
+Besides the alignment on contact frames it prints each retargeting's largest change in one
+frame (60 Hz anchors) per episode, averaged per task: of the flange position (mm) and of a
+hand actuator (deg) - what the platform's servos are asked to follow.
 """
 from __future__ import annotations
 
@@ -58,6 +63,10 @@ def test_contact_alignment_and_glove_bias_against_ground_truth(tmp_path):
         before, after = Path(os.environ["BENCH_BEFORE"]), Path(os.environ["BENCH_AFTER"])
     else:
         before, after = _processed(tmp_path)
+    runs = {"before": before, "after": after}
+    for item in filter(None, os.environ.get("BENCH_ALSO", "").split(",")):
+        name, _, folder = item.partition("=")
+        runs[name] = Path(folder)
     robot = get_robot("inspire_xarm6")
     kin = HandKinematics(robot.hand())
     R_mount = Rotation.from_quat(robot.mount_quat).as_matrix()
@@ -82,7 +91,7 @@ def test_contact_alignment_and_glove_bias_against_ground_truth(tmp_path):
                           1e3 * float(np.mean(gap(est) - gap(truth))) if pinch.any() else np.nan})
         tips = truth.tips @ HUMAN_TO_ROBOT_R.T
         normals = truth.normals @ HUMAN_TO_ROBOT_R.T
-        dfs = {k: pd.read_parquet(p / "retargeted" / e / "retargeted.parquet") for k, p in (("before", before), ("after", after))}
+        dfs = {k: pd.read_parquet(p / "retargeted" / e / "retargeted.parquet") for k, p in runs.items()}
         for k, df in dfs.items():
             acts = df[list(hand_columns(robot))].to_numpy(float)
             # the wrist offset the contact alignment gave the arm: the flange's displacement
@@ -91,7 +100,9 @@ def test_contact_alignment_and_glove_bias_against_ground_truth(tmp_path):
             Rh = Rotation.from_quat(df[["ee_qx", "ee_qy", "ee_qz", "ee_qw"]].to_numpy(float)).as_matrix() @ R_mount
             off = np.einsum("nji,nj->ni", Rh, ee[k] - ee["before"])
             a = alignment_errors(kin, acts, off, tips, normals, touching)
-            rows.append({"episode": e, "task": r.task, "retarget": k,
+            steps = {"max_step_ee_mm": 1e3 * float(np.linalg.norm(np.diff(ee[k], axis=0), axis=1).max()),
+                     "max_step_act_deg": float(np.degrees(np.abs(np.diff(acts, axis=0))).max())}
+            rows.append({"episode": e, "task": r.task, "retarget": k, **steps,
                          **{m: float(np.mean(v)) if v.size else np.nan for m, v in a.items()}})
     g = pd.DataFrame(glove)
     t = pd.DataFrame(rows)
@@ -100,4 +111,6 @@ def test_contact_alignment_and_glove_bias_against_ground_truth(tmp_path):
     print("\nrobot pads vs the human's true pads on contact frames (mean per episode, then per task):")
     print(t.groupby(["task", "retarget"])[["pad_mm", "normal_deg", "aperture_mm", "centroid_mm", "facing_deg"]]
           .mean().round(1).to_string())
-    assert len(t) == 2 * len(recs) and np.isfinite(t["pad_mm"]).all()
+    print("\nlargest change in one frame (per episode, then mean / max per task):")
+    print(t.groupby(["task", "retarget"])[["max_step_ee_mm", "max_step_act_deg"]].agg(["mean", "max"]).round(1).to_string())
+    assert len(t) == len(runs) * len(recs) and np.isfinite(t["pad_mm"]).all()
