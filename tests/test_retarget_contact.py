@@ -46,6 +46,13 @@ def test_contact_schedule_pre_shapes_over_the_approach_and_blends_out_after():
     assert 0 < at(s.open_m, 1.85) < 0.01 and at(s.open_m, 2.5) == 0 and at(s.open_m, 3.1) == 0
     assert (np.abs(np.diff(s.weight[:, 1])) < 0.1).all()  # no jump in the weight
     assert (s.weight[:, [0, 2, 3, 4]] == 0).all() and np.array_equal(contact_weights(f, t, cfg), s.weight)
+    # a second contact 0.5 s after the first (a stroke): aligned throughout, no margin
+    f2 = f.copy()
+    f2[(t >= 3.5) & (t < 3.8), 1] = 1.0
+    s2 = contact_schedule(f2, t, cfg)
+    gap = (t >= 3.0) & (t < 3.5)
+    assert (s2.open_m[gap, 1] == 0).all() and (s2.weight[gap, 1] == 1).all()
+    assert np.array_equal(s2.open_m[t < 3.0], s.open_m[t < 3.0])
     with pytest.raises(ConfigError):
         ContactConfig(approach_s=0.5, blend_s=0.3, close_s=0.35)  # would close before aligning
 

@@ -23,7 +23,8 @@ object with a bare link first (measured: the thumb's distal link knocks the inse
 marker over 0.2-0.8 s before the human's pads touch it). So, from ``approach_s`` before
 a contact, the robot pre-shapes to that contact's pad geometry (the human's pads at the
 contact's first frame, hand frame), each pad held ``open_margin_m`` back along its normal
-(a pinch is that much wider on each side), and closes the margin over the last
+(a pinch is that much wider on each side; not for a contact that follows the previous one
+within ``approach_s``, whose pads are still aligned), and closes the margin over the last
 ``close_s``: the human reach-to-grasp shape in which the grip aperture opens wider than
 the object early in the reach and closes onto it over its last third (Jeannerod 1984;
 Smeets & Brenner 1999). After a contact the alignment blends out over ``blend_s``.
@@ -182,8 +183,10 @@ def contact_schedule(pad_force_n: np.ndarray, t_s: np.ndarray, config: ContactCo
         in contact (force > ``contact_n``): weight 1, the frame's own pad, no margin. Within
         ``approach_s`` before a contact: the weight ramps 0 -> 1 over the first ``blend_s``,
         the target is the contact's first frame and the margin ``open_margin_m`` closes to 0
-        over the last ``close_s``. After a contact: the frame's own pad, the weight ramping
-        1 -> 0 over ``blend_s`` (where an approach and a release overlap, the larger weight's).
+        over the last ``close_s`` (no margin where the previous contact ended less than
+        ``approach_s`` before: the pads are still aligned). After a contact: the frame's own
+        pad, the weight ramping 1 -> 0 over ``blend_s`` (where an approach and a release
+        overlap, the larger weight's).
     """
     f = np.nan_to_num(np.asarray(pad_force_n, float))
     t = np.asarray(t_s, float)
@@ -211,8 +214,12 @@ def contact_schedule(pad_force_n: np.ndarray, t_s: np.ndarray, config: ContactCo
         approach = ~on & (a > 0) & (a >= r)
         weight[:, j] = np.where(on, 1.0, np.maximum(a, r))
         source[approach, j] = onsets[k[approach]]
+        # the margin keeps an unaligned hand's pads off the object; a contact that follows the
+        # last within approach_s (a stroke, a re-grip) finds the pads still in place: none
+        fresh = np.r_[True, t[onsets[1:]] - t[ends[:-1]] > cfg.approach_s]
+        held_open = approach & fresh[np.minimum(k, len(onsets) - 1)]
         if cfg.close_s > 0:
-            open_m[approach, j] = cfg.open_margin_m * _smoothstep(ahead[approach] / cfg.close_s)
+            open_m[held_open, j] = cfg.open_margin_m * _smoothstep(ahead[held_open] / cfg.close_s)
     return ContactSchedule(weight, source, open_m)
 
 
