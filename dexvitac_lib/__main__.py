@@ -300,7 +300,7 @@ def _retarget(sub: argparse._SubParsersAction) -> Runner:
                         "bodies.glove.save_glove_calibrations; default: the simulated operators' prompted-pose "
                         "calibration for simulated episodes, else nominal)")
     p.add_argument("--denoised", type=Path, default=None, help="output root of the denoise stage: contact-aware "
-                        "retargeting where the human's pads touch (default: plain F_R)")
+                        "retargeting where the human's pads touch and on the approach to a touch (default: plain F_R)")
     p.add_argument("--workers", type=int, default=1, help="episodes retargeted in parallel")
     add_executor_options(p)
     p.add_argument("--replay", action="store_true", help="then replay each episode on the simulated robot (success per task)")
