@@ -178,7 +178,8 @@ def test_the_approach_pre_shapes_the_contact_open_by_the_margin_then_closes():
     for sec in (1.3, 1.6):  # aligned, still open (the human's hand is 15 mm wider here: not followed)
         k = int(np.argmin(np.abs(t - sec)))
         assert 1e3 * (gap(tips[k]) - gap(human)) == pytest.approx(20.0, abs=2.0)
-        assert 1e3 * np.linalg.norm(centroid(tips[k]) - centroid(human)) < 2.0
+        # mm; the vendor thumb chain reaches this held-open pinch's centroid to 2.2 mm (the old thumb 1-2 mm)
+        assert 1e3 * np.linalg.norm(centroid(tips[k]) - centroid(human)) < 3.0
     k = int(np.argmin(np.abs(t - 2.0)))  # closed onto the contact at its first frame
     assert abs(1e3 * (gap(tips[k]) - gap(human))) < 2.0
     gaps = np.array([gap(p) for p in tips[(t > 1.3) & (t < 2.0)]])
