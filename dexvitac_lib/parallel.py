@@ -38,6 +38,7 @@ import ctypes
 import json
 import multiprocessing as mp
 import os
+import pickle
 import signal
 import socket
 import sys
@@ -199,15 +200,20 @@ def _run_one(fn: Callable[[Any], Any], job: Any, paths: Sequence[str]) -> tuple[
         return "err", exc
 
 
-_SETUPS_RUN: list[Any] = []  # in a worker: the worker_setup hooks this process has run
+_SETUPS_RUN: set[bytes] = set()  # in a worker: the worker_setup hooks this process has run (pickled)
 
 
 def _setup_once(setup: Callable[[], None] | None) -> None:
-    """Run an Executor's ``worker_setup`` in this worker unless it already ran here (a Ray
-    worker process runs many tasks, each with its own unpickled copy: compared by value)."""
-    if setup is not None and setup not in _SETUPS_RUN:
+    """Run an Executor's ``worker_setup`` in this worker unless it already ran here. A Ray
+    worker process runs many tasks, each with its own unpickled copy of the hook, so hooks
+    are compared by their pickled bytes (an instance without ``__eq__`` would otherwise run
+    again for every task). What a hook changes stays in that worker process for its life."""
+    if setup is None:
+        return
+    key = pickle.dumps(setup)
+    if key not in _SETUPS_RUN:
         setup()
-        _SETUPS_RUN.append(setup)
+        _SETUPS_RUN.add(key)
 
 
 def _die_with_parent(parent_pid: int) -> None:

@@ -186,6 +186,20 @@ def test_the_approach_pre_shapes_the_contact_open_by_the_margin_then_closes():
     assert (np.diff(gaps) <= 1e-4).all()  # closing, never re-opening
 
 
+def test_a_held_frame_at_the_onset_keeps_its_approach():
+    """A held glove frame at a contact's first frame holds that frame only: the approach
+    frames aimed at it keep their (finite) targets."""
+    t, free, contact, normals, force, plain, s = _approach_and_pinch(np.zeros(3), ContactConfig())
+    onset = int(np.argmax(force[:, THUMB] > 0))
+    held = np.zeros(len(t), bool)
+    held[onset] = True
+    approach = (s.source[:, THUMB] == onset) & (np.arange(len(t)) < onset)
+    assert approach.sum() > 30  # the approach is aimed at the onset frame
+    got = s.gather(contact, held)
+    assert np.isnan(got[onset]).all() and np.isfinite(got[approach]).all()
+    np.testing.assert_array_equal(got[approach], s.gather(contact)[approach])
+
+
 def test_bad_shapes_are_refused():
     with pytest.raises(ConfigError):
         ContactRetargeter(SPEC).retarget(np.zeros((3, 4, 3)), np.zeros((3, 4, 3)), np.zeros((3, 4, 3)), np.zeros((3, 4)),

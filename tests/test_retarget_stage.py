@@ -253,6 +253,9 @@ def test_cli_uses_the_operators_glove_calibration_file(tmp_path):
     assert main(["retarget", str(tmp_path / "aligned"), "--out", str(tmp_path / "other"), "--glove-calibration", str(f)]) == 0
     np.testing.assert_array_equal(
         pd.read_parquet(tmp_path / "other" / "demo_0000" / "retargeted.parquet")[hand].to_numpy(), runs["nominal"])
+    f.write_text('{"operators": {"op1": {"offset_deg": [NaN' + ', 0' * 19 + '], "scale": [1' + ', 1' * 19 + ']}}}')
+    with pytest.raises(RecordingError, match="finite"):
+        load_glove_calibrations(f)
     f.write_text('{"operators": {"op1": {"offset_deg": [1, 2]}}}')
     with pytest.raises(RecordingError, match=r"gloves\.json.*unreadable.*KeyError"):
         load_glove_calibrations(f)

@@ -40,6 +40,8 @@ class GloveCalibration:
             raise ConfigError(f"a glove calibration needs {len(ERGONOMICS)} offsets and scales")
         if not all(0.5 <= s <= 1.5 for s in self.scale):
             raise ConfigError(f"glove scale out of [0.5, 1.5]: {self.scale}")
+        if not np.isfinite(self.offset_deg).all():
+            raise ConfigError(f"glove offsets must be finite, got {self.offset_deg}")
 
     @classmethod
     def identity(cls) -> "GloveCalibration":

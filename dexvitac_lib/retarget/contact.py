@@ -162,9 +162,16 @@ class ContactSchedule:
     source: np.ndarray
     open_m: np.ndarray
 
-    def gather(self, per_frame: np.ndarray) -> np.ndarray:
-        """(N, n_fingers, 3) per-frame human pads or normals -> the scheduled targets."""
-        return np.asarray(per_frame)[self.source, np.arange(self.source.shape[1])]
+    def gather(self, per_frame: np.ndarray, held: np.ndarray | None = None) -> np.ndarray:
+        """(N, n_fingers, 3) per-frame human pads or normals -> the scheduled targets.
+
+        held: (N,) bool, frames whose own retargeting holds (a held glove frame): their
+        targets become NaN *after* gathering, so a held frame at a contact's onset does
+        not take away the targets of the whole approach that is aimed at it."""
+        out = np.array(np.asarray(per_frame)[self.source, np.arange(self.source.shape[1])], float)
+        if held is not None:
+            out[np.asarray(held, bool)] = np.nan
+        return out
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:

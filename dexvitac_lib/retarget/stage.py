@@ -298,10 +298,9 @@ class Retargeter:
             touching = force[:, pick] > self.config.contact.contact_n
             plan = contact_schedule(force[:, pick], t_s, self.config.contact)
             free = targets.copy()
-            bad = ~np.isfinite(free).all(axis=(1, 2))
-            unscaled[bad], normals[bad] = np.nan, np.nan
+            bad = ~np.isfinite(free).all(axis=(1, 2))  # held glove frames: those frames hold
             self.contact.reset(hand.actuators[0])
-            contact = self.contact.retarget(free, plan.gather(unscaled), plan.gather(normals), plan.weight,
+            contact = self.contact.retarget(free, plan.gather(unscaled, bad), plan.gather(normals, bad), plan.weight,
                                             hand.actuators, t_s=t_s, open_m=plan.open_m)
             actuators, offset = contact.actuators, contact.offset_m
 

@@ -143,7 +143,8 @@ def _mesh_vertices(path: str) -> np.ndarray | None:
         lines = data.decode("ascii", "replace").split("\n")
         v = [ln.split()[1:4] for ln in lines if ln.strip().startswith("vertex")]
     elif low.endswith(".obj"):
-        v = [ln.split()[1:4] for ln in data.decode("ascii", "replace").split("\n") if ln.startswith("v ")]
+        v = [parts[1:4] for ln in data.decode("ascii", "replace").split("\n")
+             if (parts := ln.split()) and parts[0] == "v"]  # indented or tab-separated too, as tinyobjloader reads them
     else:
         return None
     try:
