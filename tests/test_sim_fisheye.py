@@ -127,7 +127,7 @@ def test_culling_the_arm_meshes_changes_no_pixel():
             pos, quat = plat.camera_pose()
             cam._culled = culled
             fast = cam.render(c, pos, quat)
-            hidden += int(cam._out_of_view(c, np.asarray(pos, float), fisheye._quat_to_matrix(np.asarray(quat))).sum())
+            hidden += int(cam._out_of_view(culled, np.asarray(pos, float), fisheye._quat_to_matrix(np.asarray(quat))).sum())
             cam._culled = []
             np.testing.assert_array_equal(fast, cam.render(c, pos, quat))
         cam._culled = culled

@@ -125,6 +125,7 @@ class _CulledLink:
     link: int  # -1: the base
     corners: np.ndarray  # (K, 3) m: the corners of its visuals' bounding boxes in the link's frame
     rgba: tuple[float, float, float, float]
+    inertial: tuple  # (pos, quat) of the link's inertial frame in its link frame (constant)
 
 
 def _mesh_vertices(path: str) -> np.ndarray | None:
@@ -295,23 +296,26 @@ class FisheyeCamera:
                 corners.append((lo + box * (hi - lo)) @ _quat_to_matrix(np.asarray(v[6], float)).T + np.asarray(v[5]))
             else:
                 if len(colours) == 1:
+                    inertial = tuple(p.getDynamicsInfo(body, link, physicsClientId=client)[3:5])
                     self._culled.append(_CulledLink(client, body, link, np.concatenate(corners),
-                                                    tuple(float(c) for c in colours.pop())))
+                                                    tuple(float(c) for c in colours.pop()), inertial))
                     added += 1
         return added
 
-    def _out_of_view(self, client: int, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """(T, L) bool: registered link l (of ``client``) lies wholly outside some plane of tile t's
-        frustum, so it covers no pixel of that tile."""
+    def _culled_of(self, client: int) -> list[_CulledLink]:
+        return [c for c in self._culled if c.client == client]
+
+    def _out_of_view(self, culled: list[_CulledLink], pos: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """(T, L) bool: link l of ``culled`` (one client's) lies wholly outside some plane of
+        tile t's frustum, so it covers no pixel of that tile."""
         import pybullet as p
 
-        culled = [c for c in self._culled if c.client == client]
         out = np.zeros((len(self._tiles), len(culled)), bool)
         for i, c in enumerate(culled):
+            client = c.client
             if c.link < 0:
                 com = p.getBasePositionAndOrientation(c.body, physicsClientId=client)
-                ipos, iquat = p.getDynamicsInfo(c.body, -1, physicsClientId=client)[3:5]
-                frames = [com, p.multiplyTransforms(*com, *p.invertTransform(ipos, iquat))]
+                frames = [com, p.multiplyTransforms(*com, *p.invertTransform(*c.inertial))]
             else:
                 st = p.getLinkState(c.body, c.link, computeForwardKinematics=True, physicsClientId=client)
                 frames = [st[0:2], st[4:6]]
@@ -364,8 +368,8 @@ class FisheyeCamera:
         pos = np.asarray(pos, dtype=float)
         R = _quat_to_matrix(np.asarray(quat_xyzw, dtype=float))
         atlas = np.zeros(self._atlas_shape, dtype=np.uint8)
-        culled = [c for c in self._culled if c.client == client]
-        hide = self._out_of_view(client, pos, R) if culled else np.zeros((len(self._tiles), 0), bool)
+        culled = self._culled_of(client)
+        hide = self._out_of_view(culled, pos, R) if culled else np.zeros((len(self._tiles), 0), bool)
         shown = np.ones(len(culled), bool)
 
         def show(want: np.ndarray) -> None:  # TinyRenderer skips a fully transparent shape entirely

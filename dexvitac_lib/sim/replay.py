@@ -19,49 +19,33 @@ low-level mechanisms (force-limited hand servo, arm admittance) for the ablation
 Time: replay time 0 is the first anchor; the human episode started ~one tactile frame
 (17 ms) before it.
 
-Measured (``data/replay/replay_ablation.json``, the ``replay`` CLI; robot successes of
-the human's 16 successful demonstrations of data/sample, inspire_xarm6, force-limited
-hand + compliant arm; "plain" = the retargeting before contact-aware F_R, "contact" = the
-pipeline's default, contact-aware F_R with per-operator glove calibration):
+Measured (``data/replay/replay_ablation.json``, the ``replay`` CLI, commands in its
+``provenance``; robot successes of the human's 17 successful demonstrations of data/sample,
+inspire_xarm6 with the vendor-URDF thumb, force-limited hand + compliant arm; "plain" =
+``RetargetConfig(contact=None)`` with nominal glove calibration, "contact" = the pipeline's
+default, contact-aware F_R with its approach pre-shape and per-operator glove calibration):
 
 ==========================  =========  =======  =========  =====
 retargeting, layout         pipetting  erasing  insertion  fruit
 ==========================  =========  =======  =========  =====
-plain, position             0/4        1/3      0/5        0/4
-plain, force_target         0/4        0/3      0/5        0/4
-contact, position           0/4        1/3      0/5        0/4
-contact, force_target       0/4        0/3      0/5        0/4
+plain, position             0/5        1/3      0/5        0/4
+plain, force_target         0/5        0/3      0/5        0/4
+contact, position           0/5        0/3      0/5        0/4
+contact, force_target       0/5        0/3      0/5        0/4
 ==========================  =========  =======  =========  =====
 
-Insertion rows: the sample's re-recorded insertion episodes (hidden grasp depth), at
-commit 12f5ddb; "plain" there is ``RetargetConfig(contact=None)`` with nominal glove
-calibration (the JSON's ``provenance``).
-
-Failure modes: pipetting - the bulb's peak force rises from 0-0.4 N (plain) to 0.4-2.5 N
-(contact) but is held in the band for 0-0.05 s of the 0.6-0.9 s needed; erasing -
-under-covered (contact 0-88 %, plain 17-88 %); insertion - the marker never reaches the
-hole in any of the 20 replays (end tilt 29-90 deg; peak pad force 0-5 N, 16 N once). In
-all 10 position-layout replays diagnosed at 1 kHz (plain and contact, every episode) the
-grasp never engages and no pad touches the marker (0 N s on the pads): 0.22-0.81 s before
-the human's first pad contact the bare thumb distal link (9 of 10; else the index's
-intermediate link) strikes it, with the thumb pad 24-26 mm from the marker's axis (radius
-7 mm) facing 135-144 deg away from it, and pushes it off the rack (0.26-1.9 N s through
-bare links): it ends lying on the table (9 of 10) or thrown off it
-(``tests/benchmarks/test_bench_insertion_contacts.py``). Contact-aware F_R
-also makes steps in its trajectory: its largest step in one 60 Hz frame is 24-27 mm at the
-wrist and 28-50 deg in a hand actuator (plain: 11-14 mm, 2.5-3.4 deg), e.g. 17-18 mm and
-18-25 deg in the frame where the human's contact starts (insertion_0000, _0004);
-fruit - plain never grips (0 of 3 in the basket, pads unloaded), contact grips and crushes
-the first fruit at 5.5-11 N through the bare thumb (its distal link, in both episodes
-checked; the pads carry < 2 N): the Inspire thumb's pad can face the index pad only to
-within ~58 deg at best (a grid over its actuator range), so the pinch loads its side.
+Failure modes (contact, position): pipetting - the pads reach the force window but hold it
+too briefly; erasing - under-covered (0-75 %); insertion - the marker tips over (90 deg);
+fruit - not lifted, or the first fruit crushed at 4.4 N (threshold 4.3 N). The pads now
+carry the load; the thumb pad can face the index pad only to within ~82 deg of opposed
+(``bodies.pinch.pinch_feasibility``). Which link touches the insertion marker first:
+``tests/benchmarks/test_bench_insertion_contacts.py``.
 """
 from __future__ import annotations
 
-from functools import lru_cache
-
 import json
 import time
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Sequence
 

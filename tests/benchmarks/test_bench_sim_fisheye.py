@@ -68,7 +68,7 @@ def test_robot_camera_arm_culling(task, size=(80, 80), frames=40):
                 out[mode] = cam.render(c, pos, quat)
                 cpu[mode] += time.process_time() - t0
             cam._culled = culled
-            share += cam._out_of_view(c, np.asarray(pos, float), fisheye._quat_to_matrix(np.asarray(quat))).mean()
+            share += cam._out_of_view(culled, np.asarray(pos, float), fisheye._quat_to_matrix(np.asarray(quat))).mean()
             assert np.array_equal(out["culled"], out["all"])
         print(f"\n{task} {size[0]}x{size[1]}: {cpu['culled'] / frames * 1e3:.1f} ms culled vs "
               f"{cpu['all'] / frames * 1e3:.1f} ms all (x{cpu['all'] / max(cpu['culled'], 1e-9):.2f}), "
