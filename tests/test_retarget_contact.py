@@ -55,6 +55,10 @@ def test_contact_schedule_pre_shapes_over_the_approach_and_blends_out_after():
     assert np.array_equal(s2.open_m[t < 3.0], s.open_m[t < 3.0])
     with pytest.raises(ConfigError):
         ContactConfig(approach_s=0.5, blend_s=0.3, close_s=0.35)  # would close before aligning
+    with pytest.raises(ConfigError, match="close_s > 0"):
+        ContactConfig(close_s=0.0, open_margin_m=0.01)  # a margin that would never close
+    blend_only = ContactConfig(approach_s=0.3, blend_s=0.3, close_s=0.0, open_margin_m=0.0)
+    assert (contact_schedule(f, t, blend_only).open_m == 0).all()
 
 
 def _pinch_frames(a_star: np.ndarray, shift_m: np.ndarray, n: int = 40):

@@ -134,5 +134,11 @@ def test_culling_the_arm_meshes_changes_no_pixel():
         assert hidden > 0
         # colours are restored after every frame
         assert [v[7] for v in p.getVisualShapeData(plat.arm, physicsClientId=c)] == [l.rgba for l in culled]
+        # a recoloured link, registered again, keeps its new colour after a culled frame
+        red = (1.0, 0.0, 0.0, 1.0)
+        p.changeVisualShape(plat.arm, culled[-1].link, rgbaColor=red, physicsClientId=c)
+        assert cam.cull_meshes_of(c, plat.arm) == len(culled) and len(cam._culled) == len(culled)
+        cam.render(c, pos, quat)
+        assert p.getVisualShapeData(plat.arm, physicsClientId=c)[-1][7] == red
     finally:
         env.close()

@@ -129,6 +129,9 @@ class ContactConfig:
             raise ConfigError(f"ContactConfig: need 0 < blend_s <= approach_s and close_s <= approach_s - blend_s "
                               f"(the pads align before they close), got blend_s={self.blend_s}, "
                               f"approach_s={self.approach_s}, close_s={self.close_s}")
+        if self.open_margin_m > 0 and self.close_s == 0:
+            raise ConfigError(f"ContactConfig: open_margin_m={self.open_margin_m} needs close_s > 0 (the margin "
+                              "closes over close_s before the contact); set open_margin_m=0 for no pre-shape margin")
         if self.max_iters < 1 or not 0 < self.offset_cost_contact <= self.offset_cost_free:
             raise ConfigError("ContactConfig: max_iters >= 1 and 0 < offset_cost_contact <= offset_cost_free required")
 
@@ -225,7 +228,7 @@ def contact_schedule(pad_force_n: np.ndarray, t_s: np.ndarray, config: ContactCo
         # last within approach_s (a stroke, a re-grip) finds the pads still in place: none
         fresh = np.r_[True, t[onsets[1:]] - t[ends[:-1]] > cfg.approach_s]
         held_open = approach & fresh[np.minimum(k, len(onsets) - 1)]
-        if cfg.close_s > 0:
+        if cfg.open_margin_m > 0:  # then close_s > 0 (validated)
             open_m[held_open, j] = cfg.open_margin_m * _smoothstep(ahead[held_open] / cfg.close_s)
     return ContactSchedule(weight, source, open_m)
 

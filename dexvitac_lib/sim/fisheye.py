@@ -277,8 +277,13 @@ class FisheyeCamera:
         reports the visual origin relative to one of them; taking both keeps the test
         conservative). Returns how many links are registered (links with primitive shapes,
         several colours or an unreadable mesh are always drawn).
+
+        A culled link is shown again in the colour read here: after recolouring a link of
+        ``body``, call this again (it replaces the body's earlier registration).
         """
         import pybullet as p
+
+        self._culled = [c for c in self._culled if (c.client, c.body) != (client, body)]
 
         links: dict[int, list] = {}
         for v in p.getVisualShapeData(body, physicsClientId=client):

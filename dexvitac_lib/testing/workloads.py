@@ -7,6 +7,7 @@ the driver (spawned pool workers, Ray).
 """
 from __future__ import annotations
 
+import fcntl
 import importlib
 import os
 import signal
@@ -18,8 +19,13 @@ from pathlib import Path
 def _count_attempt(count: Path) -> int:
     """Add one to the attempt counter in the file ``count`` (shared by every worker that sees
     it) and return the new count."""
-    n = (int(count.read_text()) if count.exists() else 0) + 1
-    count.write_text(str(n))
+    with open(count, "a+") as f:  # one worker at a time: the lock goes with the file
+        fcntl.flock(f, fcntl.LOCK_EX)
+        f.seek(0)
+        n = int(f.read() or 0) + 1
+        f.seek(0)
+        f.truncate()
+        f.write(str(n))
     return n
 
 
