@@ -30,6 +30,7 @@ import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -379,6 +380,7 @@ class HumanHand:
                  for j in range(p.getNumJoints(self.body, physicsClientId=client))}
         self.joint_names: tuple[str, ...] = HUMAN_JOINTS
         self.joint_index = np.array([names[n] for n in HUMAN_JOINTS])
+        self._joint_list = self.joint_index.tolist()
         self.pad_link: dict[str, int] = {f: names[f"{f}_pad_fixed"] for f in FINGERS}
         self.limits = JOINT_LIMITS_RAD.copy()
         tq = params.max_torque_nm
@@ -436,10 +438,10 @@ class HumanHand:
         q = np.asarray(q, dtype=float)
         if q.shape != (len(HUMAN_JOINTS),):
             raise ValueError(f"expected ({len(HUMAN_JOINTS)},) joint targets, got shape {q.shape}")
-        self._targets = np.clip(q, self.limits[:, 0], self.limits[:, 1])
+        self._targets = np.minimum(np.maximum(q, self.limits[:, 0]), self.limits[:, 1])  # = np.clip, cheaper
         n = len(HUMAN_JOINTS)
         p.setJointMotorControlArray(
-            self.body, self.joint_index.tolist(), p.POSITION_CONTROL, targetPositions=self._targets.tolist(),
+            self.body, self._joint_list, p.POSITION_CONTROL, targetPositions=self._targets.tolist(),
             forces=self._max_torque, positionGains=[self.params.position_gain] * n,
             velocityGains=[self.params.velocity_gain] * n, physicsClientId=self.client)
 
@@ -449,7 +451,7 @@ class HumanHand:
 
     def joint_angles(self) -> np.ndarray:
         """(20,) joint angles, rad, ``HUMAN_JOINTS`` order."""
-        states = p.getJointStates(self.body, self.joint_index.tolist(), physicsClientId=self.client)
+        states = p.getJointStates(self.body, self._joint_list, physicsClientId=self.client)
         return np.array([s[0] for s in states])
 
     def joint_velocities(self) -> np.ndarray:
@@ -494,9 +496,15 @@ class HumanHand:
     def camera_mount_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World pose of the first-person fisheye: +z optical axis (through the middle
         fingertip of the flat hand), +x image right, +y image down."""
-        return self._mounted(_camera_mount(self.params))
+        return self._mounted(self._mounts[0])
 
     def t265_mount_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World pose of the T265 on the back of the wrist, in T265 axes (+X right,
         +Y up, +Z back; it looks along -Z, forward over the fingers)."""
-        return self._mounted(t265_mount_in_wrist(self.params))
+        return self._mounted(self._mounts[1])
+
+    @cached_property
+    def _mounts(self) -> tuple[tuple, tuple]:
+        """(camera, T265) mounts in the wrist frame: fixed by ``params``, so worked out once
+        (a scipy rotation per 200 Hz pose sample cost more than the sample itself)."""
+        return _camera_mount(self.params), t265_mount_in_wrist(self.params)

@@ -329,8 +329,10 @@ def _simulate(client: int, task, hand: HumanHand, board: TactileSensorModel, cam
               n_max: int, dt_ns: int, jpeg_quality: int) -> _SimRecord:
     """Step the world at 1 kHz, playing the demonstrator and sampling the sensors."""
     out = _SimRecord()
-    due = {s: st.t_true_ns for s, st in stamps.items()}
+    # each stream's sample times as Python ints, and the time of its next sample (-1: none left)
+    due = {s: st.t_true_ns.tolist() for s, st in stamps.items()}
     nxt = {s: 0 for s in stamps}
+    next_t = {s: due[s][0] if due.get(s) else -1 for s in STREAM_NAMES}
     touch = np.zeros(len(hand.pad_link))
     acc_force = np.zeros((len(hand.pad_link),) + board.bias_counts.shape[1:])
     acc_n = 0
@@ -339,8 +341,12 @@ def _simulate(client: int, task, hand: HumanHand, board: TactileSensorModel, cam
     # 4 ms or at once when what touches a pad changes (a press moves < 0.1 mm in 4 ms)
     pads = HandPads(client, hand, refresh_every=4)
 
-    def is_due(s: str, t: int) -> bool:
-        return s in due and nxt[s] < due[s].size and due[s][nxt[s]] == t
+    def advance(s: str) -> int:
+        """Index of stream ``s``'s sample due now; moves its next sample on."""
+        i = nxt[s]
+        nxt[s] = i + 1
+        next_t[s] = due[s][i + 1] if i + 1 < len(due[s]) else -1
+        return i
 
     for k in range(1, n_max + 1):
         cmd = task.command((k - 1) * dt_ns / _NS, hand, touch)
@@ -357,8 +363,8 @@ def _simulate(client: int, task, hand: HumanHand, board: TactileSensorModel, cam
         acc_force += force
         acc_n += 1
         acc_contact |= touch > 0
-        if is_due("tactile", t_ns):
-            i = nxt["tactile"]
+        if next_t["tactile"] == t_ns:
+            i = advance("tactile")
             frame = board.frame(device_ns=int(stamps["tactile"].device_ns[i]))
             if not stamps["tactile"].dropped[i]:
                 out.tactile_frames.append(frame)
@@ -367,19 +373,17 @@ def _simulate(client: int, task, hand: HumanHand, board: TactileSensorModel, cam
             acc_force[:] = 0.0
             acc_n = 0
             acc_contact[:] = False
-            nxt["tactile"] += 1
-        if is_due("glove", t_ns):
+        if next_t["glove"] == t_ns:
+            advance("glove")
             out.glove_q.append(hand.joint_angles())
-            nxt["glove"] += 1
-        if is_due("pose", t_ns):
+        if next_t["pose"] == t_ns:
+            advance("pose")
             pos, quat = hand.t265_mount_pose()
             out.pose_pos.append(pos)
             out.pose_quat.append(quat)
-            nxt["pose"] += 1
-        if is_due("camera", t_ns):
-            if not stamps["camera"].dropped[nxt["camera"]]:
+        if next_t["camera"] == t_ns:
+            if not stamps["camera"].dropped[advance("camera")]:
                 out.jpegs.append(_jpeg(cam.render(client, *hand.camera_mount_pose()), jpeg_quality))
-            nxt["camera"] += 1
         out.end_ns = t_ns
         if task.done(t_s):
             break

@@ -356,15 +356,25 @@ class TactileSensorModel:
         self._last_ns: int | None = None
         self._seq = 0
         self._geometry = DEFAULT_GEOMETRY
+        # constants of the 1 kHz path, worked out once (the same numbers each sample)
+        self._decay = np.exp(-self._dt_s / c.hysteresis_tau_s)
+        self._walk_std = c.drift_counts_per_sqrt_s * np.sqrt(self._dt_s)
+        self._ghost_p = c.ghost_rate_hz * self._dt_s
+        self._buf = np.empty(TACTILE_SHAPE)
 
     # -------------------------------------------------------------- 1 kHz
-    def _offset(self, t_ns: int) -> np.ndarray:
+    def _offset(self, t_ns: int, walk_z: np.ndarray | None = None) -> np.ndarray:
+        """The offset of every taxel at ``t_ns`` (counts), stepping the drift's random walk
+        by ``walk_z`` (standard normals, (5,); None: drawn here)."""
         c = self.config
         off = self.bias_counts
         if c.warmup_counts > 0:
             off = off + self.warmup_amp * (1.0 - np.exp(-max(t_ns - self.t0_ns, 0) * 1e-9 / c.warmup_tau_s))
         if c.drift_counts_per_sqrt_s > 0:
-            self._walk += self.rng.normal(0.0, c.drift_counts_per_sqrt_s * np.sqrt(self._dt_s), self._walk.shape)
+            if walk_z is None:
+                walk_z = self.rng.standard_normal(self._walk.size)
+            # = rng.normal(0, std, shape): numpy draws loc + scale * standard normal
+            self._walk += (0.0 + self._walk_std * walk_z).reshape(self._walk.shape)
             off = off + self._walk
         return off
 
@@ -372,7 +382,10 @@ class TactileSensorModel:
         c = self.config
         if c.ghost_rate_hz <= 0:
             return None
-        for pad in np.flatnonzero(self.rng.random(TACTILE_SHAPE[0]) < c.ghost_rate_hz * self._dt_s):
+        onset = self.rng.random(TACTILE_SHAPE[0]) < self._ghost_p
+        if not self._ghosts and not onset.any():  # nearly every sample: no ghost
+            return None
+        for pad in np.flatnonzero(onset):
             g = self._geometry
             xy = self.rng.uniform(-0.5, 0.5, 2) * np.array([g.length_m, g.width_m])
             sigma = self.rng.uniform(1.0, 2.5) * min(g.pitch_m)
@@ -402,23 +415,29 @@ class TactileSensorModel:
         if f.shape != TACTILE_SHAPE:
             raise ValueError(f"expected true_force of shape {TACTILE_SHAPE}, got {f.shape}")
         c = self.config
-        f = np.maximum(f, 0.0)
+        f = np.maximum(f, 0.0, out=self._buf)
         total = f.sum(axis=(1, 2), keepdims=True)  # pad full scale: the sensing layer saturates
-        f = f * np.minimum(1.0, c.saturation_n / np.maximum(total, 1e-12))
+        f *= np.minimum(1.0, c.saturation_n / np.maximum(total, 1e-12))
         if c.hysteresis > 0:  # unloading reads above loading: fading memory of the peak
-            self._peak = np.maximum(f, self._peak * np.exp(-self._dt_s / c.hysteresis_tau_s))
-            f = f + c.hysteresis * (self._peak - f)
+            self._peak = np.maximum(f, self._peak * self._decay)
+            f += c.hysteresis * (self._peak - f)
         ghost = self._ghost_force(t_true_ns)
         if ghost is not None:
-            f = f + ghost
-        counts = f * self.gain / NEWTONS_PER_COUNT + self._offset(t_true_ns)
-        if c.noise_std_counts > 0:
-            counts = counts + self.rng.normal(0.0, c.noise_std_counts, TACTILE_SHAPE)
-        counts = np.clip(np.rint(counts), 0, ADC_MAX).astype(np.int64)
+            f += ghost
+        # the drift's and the noise's normals in one draw, in the order they were drawn one by one
+        n_walk = self._walk.size if c.drift_counts_per_sqrt_s > 0 else 0
+        n_noise = f.size if c.noise_std_counts > 0 else 0
+        z = self.rng.standard_normal(n_walk + n_noise) if n_walk + n_noise else None
+        f *= self.gain
+        f /= NEWTONS_PER_COUNT
+        counts = f + self._offset(t_true_ns, None if z is None else z[:n_walk])
+        if n_noise:
+            counts += (0.0 + c.noise_std_counts * z[n_walk:]).reshape(TACTILE_SHAPE)
+        counts = np.minimum(np.maximum(np.rint(counts, out=counts), 0, out=counts), ADC_MAX, out=counts)
         self._acc += counts
         self._n += 1
         self._last_ns = int(t_true_ns)
-        return counts
+        return counts.astype(np.int64)
 
     # -------------------------------------------------------------- 60 Hz
     def frame(self, device_ns: int | None = None) -> TactileFrame:

@@ -3,11 +3,14 @@
 encoding - and the simulated seconds per wall second, with and without the camera.
 
 Run ``python -m pytest tests/benchmarks/test_bench_sim_speed.py -m benchmarks -s``
-(``DEXVITAC_SPEED_TASK``, ``DEXVITAC_SPEED_SIZES=0,96,224`` (0: camera off), ``DEXVITAC_SPEED_SECONDS``
-choose the episode). To compare with another commit, run the same file there
-(``git worktree add ../before <commit>``; ``PYTHONPATH=../before python
-tests/benchmarks/test_bench_sim_speed.py``) and set the two JSON outputs side by side
-with ``--compare before.json after.json``.
+(``DEXVITAC_SPEED_TASK`` (a task, a comma list or ``all``), ``DEXVITAC_SPEED_SIZES=0,96,224`` (0: camera
+off), ``DEXVITAC_SPEED_SECONDS`` choose the episodes). To compare with another commit, run this file
+with that commit's library (``git worktree add ../before <commit>``; ``PYTHONPATH=../before python
+tests/benchmarks/test_bench_sim_speed.py > before.json``; the file only wraps functions both
+versions have) and set the two JSON outputs side by side with ``--compare before.json after.json``.
+
+A short warm-up episode per task runs first, untimed: what a process pays once (imports, the
+rosbags type store, the pinch-posture search cached on disk) is not an episode's cost.
 
 Times are this process's CPU seconds (``time.process_time``), not wall seconds: on a
 shared machine the wall clock mostly measures the other users, while CPU time is what one
@@ -27,7 +30,8 @@ import pybullet as p
 import pytest
 
 PARTS = ("physics step", "demonstrator", "task check", "tactile contacts", "tactile rays", "tactile board",
-         "camera render", "jpeg", "recording + models")
+         "camera render", "camera remap", "jpeg", "bag writing", "loop + sensor models")
+TASK_NAMES = ("pipetting", "erasing", "insertion", "fruit")
 
 
 def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: float) -> dict:
@@ -59,6 +63,7 @@ def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: fl
         wrap(rig, "hand_pressure", "tactile contacts")
     wrap(tactile.HandPads, "pressure", "tactile contacts")
     wrap(fisheye.FisheyeCamera, "render", "camera all")
+    wrap(rig, "write_episode", "bag writing")
     cls = TASKS[task]
     wrap(cls, "command", "demonstrator")
     wrap(cls, "on_step", "task check")
@@ -74,16 +79,30 @@ def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: fl
     acc["tactile contacts"] -= acc["tactile rays"]
     acc["camera render"] = acc.get("camera render", 0.0)
     acc["camera remap"] = max(acc.pop("camera all", 0.0) - acc["camera render"], 0.0)
-    acc["recording + models"] = wall - sum(acc.values())
+    acc["loop + sensor models"] = wall - sum(acc.values())
     client_iters = world.SOLVER_ITERATIONS
     return {"task": task, "camera": camera, "size": size if camera else None, "sim_s": r.duration_s,
             "wall_s": wall, "sim_s_per_wall_s": r.duration_s / wall, "solver_iterations": client_iters,
             "parts_s": dict(acc)}
 
 
-def run_all(task: str, seconds: float, sizes: list[int]) -> list[dict]:
-    """One episode per camera size (0: camera off)."""
-    return [episode_breakdown(task, 3, s > 0, s, seconds) for s in sizes]
+def run_all(tasks: list[str], seconds: float, sizes: list[int]) -> list[dict]:
+    """Per task, an untimed warm-up, then one episode per camera size (0: camera off)."""
+    from dexvitac_lib.sim import rig
+
+    rows = []
+    for task in tasks:
+        with tempfile.TemporaryDirectory() as tmp:
+            rig.run_episode(task, 3, Path(tmp) / "warm", camera=True, camera_size=(32, 32), duration_s=0.05)
+        rows += [episode_breakdown(task, 3, s > 0, s, seconds) for s in sizes]
+    return rows
+
+
+def _settings() -> tuple[list[str], float, list[int]]:
+    task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
+    tasks = list(TASK_NAMES) if task == "all" else [t for t in task.split(",") if t]
+    sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "0,96,224").split(",") if s]
+    return tasks, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes
 
 
 def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
@@ -94,7 +113,7 @@ def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
         out.append(head)
         out.append(f"  {'part (CPU s)':<20}" + (f"{'before':>10}" if b else "") + f"{'after' if b else 's':>10}"
                    + ("  speed-up" if b else ""))
-        for part in list(PARTS[:7]) + ["camera remap"] + list(PARTS[7:]):
+        for part in PARTS:
             now = r["parts_s"].get(part, 0.0)
             line = f"  {part:<20}"
             if b:
@@ -110,14 +129,18 @@ def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
                     f"({r['sim_s_per_wall_s'] / b['sim_s_per_wall_s']:.1f}x); solver iterations "
                     f"{b['solver_iterations']} -> {r['solver_iterations']}")
         out.append(tail)
+    if before:  # the slowest task per camera size counts
+        for size in sorted({r["size"] or 0 for r in rows}):
+            pick = [(b, r) for b, r in zip(before, rows) if (r["size"] or 0) == size]
+            b, r = min(pick, key=lambda br: br[1]["sim_s_per_wall_s"])
+            out.append(f"slowest at camera={size or 'off'}: {r['task']} {r['sim_s_per_wall_s']:.2f} sim s per CPU s"
+                       f" (before: slowest {min(x[0]['sim_s_per_wall_s'] for x in pick):.2f})")
     return "\n".join(out)
 
 
 @pytest.mark.benchmarks
 def test_episode_speed_breakdown():
-    task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
-    sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "0,96,224").split(",") if s]
-    rows = run_all(task, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes)
+    rows = run_all(*_settings())
     print("\n" + format_rows(rows))
 
 
@@ -128,6 +151,4 @@ if __name__ == "__main__":
         for pa, pb in pairs:
             print(format_rows(json.loads(pb.read_text()), json.loads(pa.read_text())))
     else:
-        task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
-        sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "0,96,224").split(",") if s]
-        print(json.dumps(run_all(task, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes)))
+        print(json.dumps(run_all(*_settings())))

@@ -22,6 +22,7 @@ Units: metres, seconds, newtons, radians; quaternions xyzw; world z up, table to
 """
 from __future__ import annotations
 
+import bisect
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -385,9 +386,12 @@ class GraspModel:
             if f <= 0:
                 continue
             total += f
-            acc = per_link.setdefault(c[4], [0.0, np.zeros(3)])
+            acc = per_link.setdefault(c[4], [0.0, 0.0, 0.0, 0.0])
             acc[0] += f
-            acc[1] = acc[1] + f * np.asarray(c[7])  # normal on B... from B to A: push on obj
+            n = c[7]  # normal on B... from B to A: push on obj
+            acc[1] += f * n[0]
+            acc[2] += f * n[1]
+            acc[3] += f * n[2]
         self.squeeze_n = total
         opposing = self._opposing(per_link, self.f_off if self.held else self.f_on)
         if self.held and not opposing:
@@ -401,7 +405,13 @@ class GraspModel:
 
     @staticmethod
     def _opposing(per_link: dict, threshold: float) -> bool:
-        strong = [(f, n / max(np.linalg.norm(n), 1e-12)) for f, n in per_link.values() if f > threshold]
+        """Two links of ``per_link`` ({link: [force N, force-weighted normal x, y, z]}) above
+        ``threshold`` N press from opposing sides."""
+        strong = []
+        for f, *n in per_link.values():
+            if f > threshold:
+                n = np.array(n)
+                strong.append((f, n / max(math.sqrt(n.dot(n)), 1e-12)))  # = np.linalg.norm(n)
         for i in range(len(strong)):
             for j in range(i + 1, len(strong)):
                 if float(strong[i][1] @ strong[j][1]) < -0.35:
@@ -504,6 +514,7 @@ class PinchFamily:
 
     def __init__(self, seps: np.ndarray, q: np.ndarray, mid: np.ndarray, axis: np.ndarray, fingers: tuple[str, ...]):
         self.seps, self.q, self.mid, self.axis, self.fingers = seps, q, mid, axis, fingers
+        self._seps = [float(v) for v in seps]  # for bisect in at(), called every step
 
     @classmethod
     def for_hand(cls, hand, fingers: tuple[str, ...] = ("index",),
@@ -617,9 +628,9 @@ class PinchFamily:
 
     def at(self, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q (20,), mid (3,), axis (3,)) for pad separation ``s`` m (interpolated, clamped)."""
-        seps = self.seps
-        s = min(max(float(s), float(seps[0])), float(seps[-1]))
-        i = min(max(int(np.searchsorted(seps, s)) - 1, 0), len(seps) - 2)
+        seps = self._seps
+        s = min(max(float(s), seps[0]), seps[-1])
+        i = min(max(bisect.bisect_left(seps, s) - 1, 0), len(seps) - 2)  # = np.searchsorted(seps, s) - 1
         w = (s - seps[i]) / (seps[i + 1] - seps[i])
         q = self.q[i] + w * (self.q[i + 1] - self.q[i])
         mid = self.mid[i] + w * (self.mid[i + 1] - self.mid[i])
@@ -693,7 +704,7 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
         q[j] = (R[j, i] + R[i, j]) / s
         q[k] = (R[k, i] + R[i, k]) / s
     q = np.array(q)
-    return q / np.linalg.norm(q)
+    return q / math.sqrt(q.dot(q))  # = np.linalg.norm(q), without its overhead
 
 
 class Squeeze:

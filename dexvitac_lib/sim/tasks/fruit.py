@@ -12,6 +12,7 @@ Success = at the end every fruit lies in the basket, none crushed, none dropped.
 """
 from __future__ import annotations
 
+import bisect
 from typing import Any
 
 import numpy as np
@@ -171,6 +172,17 @@ class Fruit(Task):
         hand.reset(pos=first.wrist_pos, quat=first.wrist_quat, q=first.joints)
         # phases within one fruit's time, as fractions: reach, descend, grip, lift, carry, lower, open, rise
         self._phases = np.cumsum([0.0, 0.22, 0.1, 0.2, 0.1, 0.18, 0.06, 0.06, 0.08])
+        self._phase_list = [float(v) for v in self._phases]
+        self._paths: dict[int, list[np.ndarray]] = {}
+
+    def _path(self, i: int) -> list[np.ndarray]:
+        """The waypoints of fruit ``i``'s phases (fixed by the plan; worked out once)."""
+        if i not in self._paths:
+            aim, drop = self._aims[i], self._drops[i]
+            above, lift_to = aim + [0, 0, 0.09], aim + [0, 0, 0.1]
+            prev_drop = self._drops[i - 1] + [0, 0, 0.05] if i > 0 else self._home
+            self._paths[i] = [prev_drop, above, aim, aim, lift_to, drop + [0, 0, 0.03], drop, drop, drop + [0, 0, 0.06]]
+        return self._paths[i]
 
     def _fruit_now(self, t_s: float) -> int:
         return min(int(t_s // self._per), self.n - 1)
@@ -182,13 +194,11 @@ class Fruit(Task):
         i = self._i = self._fruit_now(t_s)
         touch = self.sense(hand, touch)
         u = (t_s - i * self._per) / self._per
-        ph = self._phases
-        k = int(np.clip(np.searchsorted(ph, u, side="right") - 1, 0, len(ph) - 2))
+        ph = self._phase_list
+        k = min(max(bisect.bisect_right(ph, u) - 1, 0), len(ph) - 2)
         a = min_jerk((u - ph[k]) / (ph[k + 1] - ph[k]))
-        aim, drop, sq = self._aims[i], self._drops[i], self._squeezes[i]
-        above, lift_to = aim + [0, 0, 0.09], aim + [0, 0, 0.1]
-        prev_drop = self._drops[i - 1] + [0, 0, 0.05] if i > 0 else self._home
-        path = [prev_drop, above, aim, aim, lift_to, drop + [0, 0, 0.03], drop, drop, drop + [0, 0, 0.06]]
+        sq = self._squeezes[i]
+        path = self._path(i)
         where = path[k] + a * (path[k + 1] - path[k])
         target = 0.0
         if k == 2:
