@@ -404,6 +404,8 @@ class HumanHand:
         p.changeConstraint(self._constraint, base_pos, base_quat, maxForce=params.wrist_max_force,
                            physicsClientId=client)
         self._targets = np.zeros(len(HUMAN_JOINTS))
+        n = len(HUMAN_JOINTS)
+        self._gains = ([params.position_gain] * n, [params.velocity_gain] * n)
         self.set_joint_targets(self._targets)
 
     # ---------------------------------------------------------------- wrist
@@ -439,11 +441,10 @@ class HumanHand:
         if q.shape != (len(HUMAN_JOINTS),):
             raise ValueError(f"expected ({len(HUMAN_JOINTS)},) joint targets, got shape {q.shape}")
         self._targets = np.minimum(np.maximum(q, self.limits[:, 0]), self.limits[:, 1])  # = np.clip, cheaper
-        n = len(HUMAN_JOINTS)
+        kp, kd = self._gains
         p.setJointMotorControlArray(
             self.body, self._joint_list, p.POSITION_CONTROL, targetPositions=self._targets.tolist(),
-            forces=self._max_torque, positionGains=[self.params.position_gain] * n,
-            velocityGains=[self.params.velocity_gain] * n, physicsClientId=self.client)
+            forces=self._max_torque, positionGains=kp, velocityGains=kd, physicsClientId=self.client)
 
     def joint_targets(self) -> np.ndarray:
         """(20,) current (clipped) joint targets, rad."""

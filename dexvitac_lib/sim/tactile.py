@@ -373,8 +373,9 @@ class TactileSensorModel:
         if c.drift_counts_per_sqrt_s > 0:
             if walk_z is None:
                 walk_z = self.rng.standard_normal(self._walk.size)
-            # = rng.normal(0, std, shape): numpy draws loc + scale * standard normal
-            self._walk += (0.0 + self._walk_std * walk_z).reshape(self._walk.shape)
+            # = rng.normal(0, std, shape): numpy draws loc + scale * standard normal (loc = 0
+            # changes at most the sign of a zero, which no count can show)
+            self._walk += (self._walk_std * walk_z).reshape(self._walk.shape)
             off = off + self._walk
         return off
 
@@ -417,10 +418,13 @@ class TactileSensorModel:
         c = self.config
         f = np.maximum(f, 0.0, out=self._buf)
         total = f.sum(axis=(1, 2), keepdims=True)  # pad full scale: the sensing layer saturates
-        f *= np.minimum(1.0, c.saturation_n / np.maximum(total, 1e-12))
+        sat = c.saturation_n
+        if not all(sat / max(t, 1e-12) >= 1.0 for t in total.ravel().tolist()):  # else the factor is 1 on every pad
+            f *= np.minimum(1.0, sat / np.maximum(total, 1e-12))
         if c.hysteresis > 0:  # unloading reads above loading: fading memory of the peak
-            self._peak = np.maximum(f, self._peak * self._decay)
-            f += c.hysteresis * (self._peak - f)
+            peak = np.multiply(self._peak, self._decay, out=self._peak)
+            np.maximum(f, peak, out=peak)
+            f += c.hysteresis * (peak - f)
         ghost = self._ghost_force(t_true_ns)
         if ghost is not None:
             f += ghost
@@ -432,7 +436,7 @@ class TactileSensorModel:
         f /= NEWTONS_PER_COUNT
         counts = f + self._offset(t_true_ns, None if z is None else z[:n_walk])
         if n_noise:
-            counts += (0.0 + c.noise_std_counts * z[n_walk:]).reshape(TACTILE_SHAPE)
+            counts += (c.noise_std_counts * z[n_walk:]).reshape(TACTILE_SHAPE)
         counts = np.minimum(np.maximum(np.rint(counts, out=counts), 0, out=counts), ADC_MAX, out=counts)
         self._acc += counts
         self._n += 1

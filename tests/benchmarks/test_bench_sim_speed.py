@@ -4,7 +4,8 @@ encoding - and the simulated seconds per wall second, with and without the camer
 
 Run ``python -m pytest tests/benchmarks/test_bench_sim_speed.py -m benchmarks -s``
 (``DEXVITAC_SPEED_TASK`` (a task, a comma list or ``all``), ``DEXVITAC_SPEED_SIZES=0,96,224`` (0: camera
-off), ``DEXVITAC_SPEED_SECONDS`` choose the episodes). To compare with another commit, run this file
+off), ``DEXVITAC_SPEED_SECONDS`` choose the episodes; ``DEXVITAC_SPEED_REPEATS`` runs each this many
+times and keeps the least CPU time). To compare with another commit, run this file
 with that commit's library (``git worktree add ../before <commit>``; ``PYTHONPATH=../before python
 tests/benchmarks/test_bench_sim_speed.py > before.json``; the file only wraps functions both
 versions have) and set the two JSON outputs side by side with ``--compare before.json after.json``.
@@ -19,6 +20,7 @@ episode costs an idle core ("sim s per CPU s" = sim s per wall s on a core of it
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import tempfile
@@ -34,11 +36,20 @@ PARTS = ("physics step", "demonstrator", "task check", "tactile contacts", "tact
 TASK_NAMES = ("pipetting", "erasing", "insertion", "fruit")
 
 
-def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: float) -> dict:
-    """Run one rig episode of ``seconds`` simulated seconds and time its parts (s)."""
+def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: float, repeats: int = 1) -> dict:
+    """Run one rig episode of ``seconds`` simulated seconds as it is, for its total CPU time
+    (the least of ``repeats`` runs: other users' load only ever adds), then once more with a
+    timer around each part (s); the timers cost a few us per call, which lands in "loop +
+    sensor models" and is why the timed run's total is longer."""
     from dexvitac_lib.sim import fisheye, rig, tactile, world
     from dexvitac_lib.sim.tasks import TASKS
 
+    plain = math.inf
+    for k in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.process_time()
+            rig.run_episode(task, seed, Path(tmp) / "ep", camera=camera, camera_size=(size, size), duration_s=seconds)
+            plain = min(plain, time.process_time() - t0)
     acc: dict[str, float] = defaultdict(float)
     saved = []
 
@@ -82,11 +93,11 @@ def episode_breakdown(task: str, seed: int, camera: bool, size: int, seconds: fl
     acc["loop + sensor models"] = wall - sum(acc.values())
     client_iters = world.SOLVER_ITERATIONS
     return {"task": task, "camera": camera, "size": size if camera else None, "sim_s": r.duration_s,
-            "wall_s": wall, "sim_s_per_wall_s": r.duration_s / wall, "solver_iterations": client_iters,
-            "parts_s": dict(acc)}
+            "wall_s": plain, "timed_s": wall, "sim_s_per_wall_s": r.duration_s / plain,
+            "solver_iterations": client_iters, "parts_s": dict(acc)}
 
 
-def run_all(tasks: list[str], seconds: float, sizes: list[int]) -> list[dict]:
+def run_all(tasks: list[str], seconds: float, sizes: list[int], repeats: int = 1) -> list[dict]:
     """Per task, an untimed warm-up, then one episode per camera size (0: camera off)."""
     from dexvitac_lib.sim import rig
 
@@ -94,15 +105,16 @@ def run_all(tasks: list[str], seconds: float, sizes: list[int]) -> list[dict]:
     for task in tasks:
         with tempfile.TemporaryDirectory() as tmp:
             rig.run_episode(task, 3, Path(tmp) / "warm", camera=True, camera_size=(32, 32), duration_s=0.05)
-        rows += [episode_breakdown(task, 3, s > 0, s, seconds) for s in sizes]
+        rows += [episode_breakdown(task, 3, s > 0, s, seconds, repeats) for s in sizes]
     return rows
 
 
-def _settings() -> tuple[list[str], float, list[int]]:
+def _settings() -> tuple[list[str], float, list[int], int]:
     task = os.environ.get("DEXVITAC_SPEED_TASK", "fruit")
     tasks = list(TASK_NAMES) if task == "all" else [t for t in task.split(",") if t]
     sizes = [int(s) for s in os.environ.get("DEXVITAC_SPEED_SIZES", "0,96,224").split(",") if s]
-    return tasks, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes
+    return (tasks, float(os.environ.get("DEXVITAC_SPEED_SECONDS", "8")), sizes,
+            int(os.environ.get("DEXVITAC_SPEED_REPEATS", "1")))
 
 
 def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
@@ -122,9 +134,10 @@ def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
             else:
                 line += f"{now:>10.2f}"
             out.append(line)
-        tail = f"  total CPU {r['wall_s']:.1f} s = {r['sim_s_per_wall_s']:.2f} sim s per CPU s"
+        timed = "" if "timed_s" not in r else f" (the timed run {r['timed_s']:.2f} s)"
+        tail = f"  total CPU {r['wall_s']:.2f} s{timed} = {r['sim_s_per_wall_s']:.2f} sim s per CPU s"
         if b:
-            tail = (f"  total CPU {b['wall_s']:.1f} -> {r['wall_s']:.1f} s; sim s per CPU s "
+            tail = (f"  total CPU {b['wall_s']:.2f} -> {r['wall_s']:.2f} s{timed}; sim s per CPU s "
                     f"{b['sim_s_per_wall_s']:.2f} -> {r['sim_s_per_wall_s']:.2f} "
                     f"({r['sim_s_per_wall_s'] / b['sim_s_per_wall_s']:.1f}x); solver iterations "
                     f"{b['solver_iterations']} -> {r['solver_iterations']}")

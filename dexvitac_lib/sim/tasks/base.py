@@ -379,6 +379,9 @@ class GraspModel:
         the caller already has them."""
         if contacts is None:
             contacts = p.getContactPoints(bodyA=self.obj, bodyB=self.gripper, physicsClientId=self.client)
+        if not contacts and self.constraint is None:  # nothing touches, nothing held: most steps
+            self.squeeze_n = 0.0
+            return 0.0
         per_link: dict[int, list] = {}
         total = 0.0
         for c in contacts:
@@ -767,16 +770,29 @@ class PinchPose:
 
     def __init__(self, family: PinchFamily):
         self.family = family
+        self._frames: dict[bytes, np.ndarray] = {}  # (axis, forward) -> world pinch frame
+
+    def _world_frame(self, axis_world: np.ndarray, forward_world: np.ndarray) -> np.ndarray:
+        """(3, 3) columns: the unit axis, the forward direction made orthogonal to it, their
+        cross product. Cached: most tasks pinch along a fixed axis every step."""
+        a = np.asarray(axis_world, float)
+        f = np.asarray(forward_world, float)
+        key = a.tobytes() + f.tobytes()
+        Rw = self._frames.get(key)
+        if Rw is None:
+            a = a / math.sqrt(float(a @ a))
+            b = f - (f @ a) * a
+            b = b / math.sqrt(float(b @ b))
+            Rw = np.array([a, b, _cross(a, b)]).T
+            if len(self._frames) >= 64:  # an axis that changes every step: keep the cache small
+                self._frames.clear()
+            self._frames[key] = Rw
+        return Rw
 
     def command(self, target: np.ndarray, axis_world: np.ndarray, forward_world: np.ndarray,
                 s: float, extra_rot: np.ndarray | None = None) -> HandCommand:
         q, mid, ax = self.family.at(s)
-        a = np.asarray(axis_world, float)
-        a = a / math.sqrt(float(a @ a))
-        f = np.asarray(forward_world, float)
-        b = f - (f @ a) * a
-        b = b / math.sqrt(float(b @ b))
-        Rw = np.array([a, b, _cross(a, b)]).T
+        Rw = self._world_frame(axis_world, forward_world)
         a_h = ax
         b_h = np.array([1.0, 0.0, 0.0]) - a_h[0] * a_h
         b_h = b_h / math.sqrt(float(b_h @ b_h))
