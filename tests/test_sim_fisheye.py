@@ -89,6 +89,7 @@ def test_renderer_skips_what_the_lens_never_sees_and_has_no_seams(scene):
     assert cam.rendered_pixels < 5 * cam.face_size ** 2 * 0.7  # side faces rendered only in part
     img = cam.render(c, [0, 0, 0], q).astype(int)
     inside = cam._inside
+    assert (img[~inside] == 0).all()  # black outside the image circle, every pixel (no mask: the maps say so)
     # the background is uniform: no black seams between cube faces inside the circle
     yy, xx = np.nonzero(inside)
     r = np.hypot(xx - cam.intr.cx, yy - cam.intr.cy)

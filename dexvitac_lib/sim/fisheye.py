@@ -202,6 +202,7 @@ class FisheyeCamera:
         max_theta = math.radians(fov_deg / 2.0) if fov_deg is not None else math.pi / 2.0
         self._build_maps(max_theta)
         self._planes = self._tile_planes()
+        self._projections = [self._projection(t) for t in self._tiles]  # fixed per tile
         self._culled: list[_CulledLink] = []
 
     # ------------------------------------------------------------------ geometry (once)
@@ -221,8 +222,10 @@ class FisheyeCamera:
         face = np.argmax(comp, axis=1)
         s = float(self.face_size)
         tiles: list[_FaceTile] = []
-        map_x = np.full(w * h, -1.0, dtype=np.float32)
-        map_y = np.full(w * h, -1.0, dtype=np.float32)
+        # pixels outside the image circle sample far off the atlas: the remap's constant
+        # border makes them black, with no mask to apply per frame
+        map_x = np.full(w * h, -16.0, dtype=np.float32)
+        map_y = np.full(w * h, -16.0, dtype=np.float32)
         row0 = 0
         atlas_w = 0
         pending: list[tuple[_FaceTile, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -380,23 +383,24 @@ class FisheyeCamera:
                 shown[k] = want[k]
 
         try:
-            for tile, hidden in zip(self._tiles, hide):
+            for tile, proj, hidden in zip(self._tiles, self._projections, hide):
                 show(~hidden)
-                self._render_tile(client, pos, R, tile, atlas)
+                self._render_tile(client, pos, R, tile, atlas, proj)
         finally:
             show(np.ones(len(culled), bool))
         out = cv2.remap(atlas, self._map1, self._map2, interpolation=cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        out[~self._inside] = 0
         return out
 
-    def _render_tile(self, client: int, pos: np.ndarray, R: np.ndarray, tile: _FaceTile, atlas: np.ndarray) -> None:
+    def _render_tile(self, client: int, pos: np.ndarray, R: np.ndarray, tile: _FaceTile, atlas: np.ndarray,
+                     projection: list[float]) -> None:
         import pybullet as p
 
         fwd, _right, down = (R @ np.asarray(v, dtype=float) for v in _FACES[tile.face])
         view = p.computeViewMatrix(pos.tolist(), (pos + fwd).tolist(), (-down).tolist(), physicsClientId=client)
         _, _, rgba, _, _ = p.getCameraImage(
-            tile.width, tile.height, viewMatrix=view, projectionMatrix=self._projection(tile),
+            tile.width, tile.height, viewMatrix=view,
+            projectionMatrix=projection,
             renderer=p.ER_TINY_RENDERER, shadow=0, lightDirection=self.light_direction,
             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
         img = np.asarray(rgba, dtype=np.uint8).reshape(tile.height, tile.width, 4)

@@ -22,6 +22,7 @@ within ``MAX_TILT_DEG`` of vertical, its lower end inside the tube's opening and
 """
 from __future__ import annotations
 
+import bisect
 import math
 from typing import Any
 
@@ -199,6 +200,9 @@ class Insertion(Task):
         hand.reset(pos=first.wrist_pos, quat=first.wrist_quat, q=first.joints)
         # reach, descend, grip, lift, turn+carry, lower, open, rise
         self._phases = np.cumsum([0.0, 0.18, 0.08, 0.14, 0.1, 0.2, 0.12, 0.06, 0.12]) * self.duration_s
+        self._phase_list = [float(v) for v in self._phases]
+        self._path: list[np.ndarray] | None = None
+        self._turns: dict[float, np.ndarray] = {}  # _turn(0) and _turn(1), used most steps
 
     def felt_marker_axis(self, hand) -> np.ndarray:
         """(3,) m, wrist frame: a point on the marker's axis as the person knows it. With
@@ -222,22 +226,29 @@ class Insertion(Task):
     def _turn(self, a: float) -> np.ndarray:
         """Rotation turning the marker's long end down, a = 0..1 of the turn (about the
         pinch axis, through the pinch)."""
+        if a in self._turns:
+            return self._turns[a]
         ang = a * math.pi / 2
         k = self._axis
         K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+        out = np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+        if a in (0.0, 1.0):
+            self._turns[a] = out
+        return out
 
     def predicted_touch(self, hand) -> np.ndarray:
         return pinch_prediction(hand, self._axis, self._width_seen, self._k_model)
 
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
         touch = self.sense(hand, touch)
-        ph = self._phases
-        k = int(np.clip(np.searchsorted(ph, t_s, side="right") - 1, 0, len(ph) - 2))
+        ph = self._phase_list
+        k = min(max(bisect.bisect_right(ph, t_s) - 1, 0), len(ph) - 2)
         a = min_jerk((t_s - ph[k]) / (ph[k + 1] - ph[k]))
-        lift = self._aim + [0, 0, 0.1]
-        path = [self._home, self._aim + [0, 0, 0.05], self._aim, self._aim, lift, self._over, self._in, self._in,
-                self._in + [0, 0, 0.08]]
+        if self._path is None:  # the waypoints are fixed by the plan
+            lift = self._aim + [0, 0, 0.1]
+            self._path = [self._home, self._aim + [0, 0, 0.05], self._aim, self._aim, lift, self._over, self._in,
+                          self._in, self._in + [0, 0, 0.08]]
+        path = self._path
         where = path[k] + a * (path[k + 1] - path[k])
         turn = 0.0 if k < 4 else (a if k == 4 else 1.0)
         if k == 3 and self.felt_axis is None and t_s >= 0.5 * (ph[3] + ph[4]):
