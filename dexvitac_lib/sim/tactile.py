@@ -211,6 +211,9 @@ class HandPads:
         out = np.zeros((len(FINGERS), g.rows, g.cols))
         self.totals = np.zeros(len(FINGERS))
         by_link = _contacts_by_link(self.client, self.hand.body)
+        if not by_link:  # the hand touches nothing
+            self._shapes.clear()
+            return out
         stiffness: dict = {}  # per call: body ids may be reused after removeBody
         for i, f in enumerate(FINGERS):
             link = self.hand.pad_link[f]
