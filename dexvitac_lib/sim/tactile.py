@@ -422,7 +422,9 @@ class TactileSensorModel:
         f = np.maximum(f, 0.0, out=self._buf)
         total = f.sum(axis=(1, 2), keepdims=True)  # pad full scale: the sensing layer saturates
         sat = c.saturation_n
-        if not all(sat / max(t, 1e-12) >= 1.0 for t in total.ravel().tolist()):  # else the factor is 1 on every pad
+        # the factor is 1 on every pad unless the most loaded one saturates (sat / x falls as x
+        # grows; a NaN takes the full path, as before)
+        if not sat / max(float(total.max()), 1e-12) >= 1.0:
             f *= np.minimum(1.0, sat / np.maximum(total, 1e-12))
         if c.hysteresis > 0:  # unloading reads above loading: fading memory of the peak
             peak = np.multiply(self._peak, self._decay, out=self._peak)
