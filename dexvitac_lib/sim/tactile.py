@@ -70,8 +70,9 @@ def _splat(xy: np.ndarray, forces: np.ndarray, sigma: np.ndarray, geometry: PadG
 def _pad_forces(client: int, body: int, pad_link: int, contacts: list, cache: dict):
     """Elastic normal force of each body touching a pad.
 
-    Returns (pad position (3,), rotation (3,3), {other body: (force N, depths (n,),
-    contact points (n,3) world, forces (n,))}) - an empty dict when nothing penetrates.
+    Returns (pad position (3,), rotation (3,3), {other body: (force N, depths [n],
+    contact points [n x (3,)] world, forces [n])}) - an empty dict when nothing penetrates
+    (lists: they are only needed as arrays when a rim contact is splatted).
     """
     k_pad = _stiffness(client, body, pad_link, cache)
     if not np.isfinite(k_pad):
@@ -82,7 +83,7 @@ def _pad_forces(client: int, body: int, pad_link: int, contacts: list, cache: di
         return None, None, {}
     pos, quat = p.getLinkState(body, pad_link, computeForwardKinematics=True, physicsClientId=client)[4:6]
     rot, pos = _rotation(quat), np.asarray(pos)
-    nx, ny, nz = rot[:, 2]
+    nx, ny, nz = rot[:, 2].tolist()
     grouped: dict[int, list] = {}
     for c in contacts:  # a handful of points: plain Python beats small numpy arrays here
         k_other = _stiffness(client, c[2], c[4], cache)
@@ -94,7 +95,7 @@ def _pad_forces(client: int, body: int, pad_link: int, contacts: list, cache: di
         g[1].append(-c[8])
         g[2].append(c[5])
         g[3].append(f)
-    per_body = {b: (g[0], np.array(g[1]), np.array(g[2]), np.array(g[3])) for b, g in grouped.items()}
+    per_body = {b: tuple(g) for b, g in grouped.items()}
     return pos, rot, per_body
 
 
@@ -118,9 +119,9 @@ def _pad_shapes(client: int, pos: np.ndarray, rot: np.ndarray, per_body: dict,
     for b, (_, depth, points, forces) in per_body.items():
         w = geometry.upsample(np.where(hit_body == b, indent, 0.0).reshape(coarse))
         if w.sum() <= 0:
-            xy = ((points - pos) @ rot)[:, :2]
-            sigma = np.maximum(np.sqrt(_FINGERTIP_RADIUS_M * depth), min(geometry.pitch_m))
-            w = _splat(xy, forces, sigma, geometry)
+            xy = ((np.array(points) - pos) @ rot)[:, :2]
+            sigma = np.maximum(np.sqrt(_FINGERTIP_RADIUS_M * np.array(depth)), min(geometry.pitch_m))
+            w = _splat(xy, np.array(forces), sigma, geometry)
         shapes[b] = w / w.sum()
     return shapes
 
@@ -202,6 +203,9 @@ class HandPads:
             raise ConfigError(f"HandPads.refresh_every must be >= 1, got {refresh_every}")
         self.client, self.hand, self.geometry, self.refresh_every = client, hand, geometry, refresh_every
         self._shapes: dict[int, tuple[int, dict[int, np.ndarray]]] = {}  # pad -> (age, shapes)
+        self._own: dict = {}  # the hand's pad links' stiffness: the hand outlives this loop
+        for link in hand.pad_link.values():
+            _stiffness(client, hand.body, link, self._own)
         self.totals = np.zeros(len(FINGERS))
         """(5,) N per pad of the last :meth:`pressure`, summed as :func:`hand_touch` sums them."""
 
@@ -214,7 +218,7 @@ class HandPads:
         if not by_link:  # the hand touches nothing
             self._shapes.clear()
             return out
-        stiffness: dict = {}  # per call: body ids may be reused after removeBody
+        stiffness = dict(self._own)  # others' per call: body ids may be reused after removeBody
         for i, f in enumerate(FINGERS):
             link = self.hand.pad_link[f]
             rows = by_link.get(link)
