@@ -347,6 +347,11 @@ def t265_mount_in_wrist(params: HandParams) -> tuple[tuple, tuple]:
     return pos, _frame_from_axes([0, -1, 0], [0, 0, 1], [-1, 0, 0])
 
 
+def _floats(v) -> list[float]:
+    """A vector as Python floats (an array's tolist: the same numbers, cheaper than a map)."""
+    return v.tolist() if isinstance(v, np.ndarray) and v.dtype == np.float64 else [float(x) for x in v]
+
+
 # --------------------------------------------------------------------------- the hand
 class HumanHand:
     """The right hand in a PyBullet world, moved by its wrist and joint targets.
@@ -416,7 +421,7 @@ class HumanHand:
     def set_wrist_pose(self, pos, quat_xyzw) -> None:
         """Command the wrist pose (world, m and xyzw); the constraint pulls the hand there
         with at most ``params.wrist_max_force`` N, so contacts push back."""
-        p.changeConstraint(self._constraint, tuple(map(float, pos)), tuple(map(float, quat_xyzw)),
+        p.changeConstraint(self._constraint, _floats(pos), _floats(quat_xyzw),
                            maxForce=self.params.wrist_max_force, physicsClientId=self.client)
 
     def wrist_pose(self) -> tuple[np.ndarray, np.ndarray]:

@@ -518,6 +518,8 @@ class PinchFamily:
     def __init__(self, seps: np.ndarray, q: np.ndarray, mid: np.ndarray, axis: np.ndarray, fingers: tuple[str, ...]):
         self.seps, self.q, self.mid, self.axis, self.fingers = seps, q, mid, axis, fingers
         self._seps = [float(v) for v in seps]  # for bisect in at(), called every step
+        # each segment's step, as at() interpolates it (the same differences, taken once)
+        self._dq, self._dmid, self._daxis = (np.diff(np.asarray(v), axis=0) for v in (q, mid, axis))
 
     @classmethod
     def for_hand(cls, hand, fingers: tuple[str, ...] = ("index",),
@@ -635,10 +637,13 @@ class PinchFamily:
         s = min(max(float(s), seps[0]), seps[-1])
         i = min(max(bisect.bisect_left(seps, s) - 1, 0), len(seps) - 2)  # = np.searchsorted(seps, s) - 1
         w = (s - seps[i]) / (seps[i + 1] - seps[i])
-        q = self.q[i] + w * (self.q[i + 1] - self.q[i])
-        mid = self.mid[i] + w * (self.mid[i + 1] - self.mid[i])
-        ax = self.axis[i] + w * (self.axis[i + 1] - self.axis[i])
+        q = self.q[i] + w * self._dq[i]
+        mid = self.mid[i] + w * self._dmid[i]
+        ax = self.axis[i] + w * self._daxis[i]
         return q, mid, ax / math.sqrt(float(ax @ ax))
+
+
+_EX = np.array([1.0, 0.0, 0.0])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -694,10 +699,11 @@ def series(*stiffness_n_m: float) -> float:
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """xyzw quaternion of a rotation matrix (Shepperd's method)."""
-    t = R[0, 0] + R[1, 1] + R[2, 2]
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R).tolist()  # floats: cheaper than numpy scalars
+    t = r00 + r11 + r22
     if t > 0:
         s = 2.0 * math.sqrt(t + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+        q = [(r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s]
     else:
         i = int(np.argmax(np.diag(R)))
         j, k = (i + 1) % 3, (i + 2) % 3
@@ -794,7 +800,7 @@ class PinchPose:
         q, mid, ax = self.family.at(s)
         Rw = self._world_frame(axis_world, forward_world)
         a_h = ax
-        b_h = np.array([1.0, 0.0, 0.0]) - a_h[0] * a_h
+        b_h = _EX - a_h[0] * a_h
         b_h = b_h / math.sqrt(float(b_h @ b_h))
         Rh = np.array([a_h, b_h, _cross(a_h, b_h)]).T
         R = Rw @ Rh.T
