@@ -142,12 +142,11 @@ def format_rows(rows: list[dict], before: list[dict] | None = None) -> str:
                     f"({r['sim_s_per_wall_s'] / b['sim_s_per_wall_s']:.1f}x); solver iterations "
                     f"{b['solver_iterations']} -> {r['solver_iterations']}")
         out.append(tail)
-    if before:  # the slowest task per camera size counts
-        for size in sorted({r["size"] or 0 for r in rows}):
-            pick = [(b, r) for b, r in zip(before, rows) if (r["size"] or 0) == size]
-            b, r = min(pick, key=lambda br: br[1]["sim_s_per_wall_s"])
-            out.append(f"slowest at camera={size or 'off'}: {r['task']} {r['sim_s_per_wall_s']:.2f} sim s per CPU s"
-                       f" (before: slowest {min(x[0]['sim_s_per_wall_s'] for x in pick):.2f})")
+    for size in sorted({r["size"] or 0 for r in rows}):  # the slowest task per camera size counts
+        pick = [(before[i] if before else None, r) for i, r in enumerate(rows) if (r["size"] or 0) == size]
+        b, r = min(pick, key=lambda br: br[1]["sim_s_per_wall_s"])
+        was = f" (before: slowest {min(x[0]['sim_s_per_wall_s'] for x in pick):.2f})" if before else ""
+        out.append(f"slowest at camera={size or 'off'}: {r['task']} {r['sim_s_per_wall_s']:.2f} sim s per CPU s{was}")
     return "\n".join(out)
 
 
