@@ -370,16 +370,14 @@ class TactileSensorModel:
         self._buf = np.empty(TACTILE_SHAPE)
 
     # -------------------------------------------------------------- 1 kHz
-    def _offset(self, t_ns: int, walk_z: np.ndarray | None = None) -> np.ndarray:
+    def _offset(self, t_ns: int, walk_z: np.ndarray | None) -> np.ndarray:
         """The offset of every taxel at ``t_ns`` (counts), stepping the drift's random walk
-        by ``walk_z`` (standard normals, (5,); None: drawn here)."""
+        by ``walk_z`` ((5,) standard normals; None when the config has no drift)."""
         c = self.config
         off = self.bias_counts
         if c.warmup_counts > 0:
             off = off + self.warmup_amp * (1.0 - np.exp(-max(t_ns - self.t0_ns, 0) * 1e-9 / c.warmup_tau_s))
         if c.drift_counts_per_sqrt_s > 0:
-            if walk_z is None:
-                walk_z = self.rng.standard_normal(self._walk.size)
             # = rng.normal(0, std, shape): numpy draws loc + scale * standard normal (loc = 0
             # changes at most the sign of a zero, which no count can show)
             self._walk += (self._walk_std * walk_z).reshape(self._walk.shape)
