@@ -30,6 +30,7 @@ import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -346,6 +347,11 @@ def t265_mount_in_wrist(params: HandParams) -> tuple[tuple, tuple]:
     return pos, _frame_from_axes([0, -1, 0], [0, 0, 1], [-1, 0, 0])
 
 
+def _floats(v) -> list[float]:
+    """A vector as Python floats (an array's tolist: the same numbers, cheaper than a map)."""
+    return v.tolist() if isinstance(v, np.ndarray) and v.dtype == np.float64 else [float(x) for x in v]
+
+
 # --------------------------------------------------------------------------- the hand
 class HumanHand:
     """The right hand in a PyBullet world, moved by its wrist and joint targets.
@@ -379,6 +385,7 @@ class HumanHand:
                  for j in range(p.getNumJoints(self.body, physicsClientId=client))}
         self.joint_names: tuple[str, ...] = HUMAN_JOINTS
         self.joint_index = np.array([names[n] for n in HUMAN_JOINTS])
+        self._joint_list = self.joint_index.tolist()
         self.pad_link: dict[str, int] = {f: names[f"{f}_pad_fixed"] for f in FINGERS}
         self.limits = JOINT_LIMITS_RAD.copy()
         tq = params.max_torque_nm
@@ -402,6 +409,8 @@ class HumanHand:
         p.changeConstraint(self._constraint, base_pos, base_quat, maxForce=params.wrist_max_force,
                            physicsClientId=client)
         self._targets = np.zeros(len(HUMAN_JOINTS))
+        n = len(HUMAN_JOINTS)
+        self._gains = ([params.position_gain] * n, [params.velocity_gain] * n)
         self.set_joint_targets(self._targets)
 
     # ---------------------------------------------------------------- wrist
@@ -412,7 +421,7 @@ class HumanHand:
     def set_wrist_pose(self, pos, quat_xyzw) -> None:
         """Command the wrist pose (world, m and xyzw); the constraint pulls the hand there
         with at most ``params.wrist_max_force`` N, so contacts push back."""
-        p.changeConstraint(self._constraint, tuple(map(float, pos)), tuple(map(float, quat_xyzw)),
+        p.changeConstraint(self._constraint, _floats(pos), _floats(quat_xyzw),
                            maxForce=self.params.wrist_max_force, physicsClientId=self.client)
 
     def wrist_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -436,12 +445,11 @@ class HumanHand:
         q = np.asarray(q, dtype=float)
         if q.shape != (len(HUMAN_JOINTS),):
             raise ValueError(f"expected ({len(HUMAN_JOINTS)},) joint targets, got shape {q.shape}")
-        self._targets = np.clip(q, self.limits[:, 0], self.limits[:, 1])
-        n = len(HUMAN_JOINTS)
+        self._targets = np.minimum(np.maximum(q, self.limits[:, 0]), self.limits[:, 1])  # = np.clip, cheaper
+        kp, kd = self._gains
         p.setJointMotorControlArray(
-            self.body, self.joint_index.tolist(), p.POSITION_CONTROL, targetPositions=self._targets.tolist(),
-            forces=self._max_torque, positionGains=[self.params.position_gain] * n,
-            velocityGains=[self.params.velocity_gain] * n, physicsClientId=self.client)
+            self.body, self._joint_list, p.POSITION_CONTROL, targetPositions=self._targets.tolist(),
+            forces=self._max_torque, positionGains=kp, velocityGains=kd, physicsClientId=self.client)
 
     def joint_targets(self) -> np.ndarray:
         """(20,) current (clipped) joint targets, rad."""
@@ -449,7 +457,7 @@ class HumanHand:
 
     def joint_angles(self) -> np.ndarray:
         """(20,) joint angles, rad, ``HUMAN_JOINTS`` order."""
-        states = p.getJointStates(self.body, self.joint_index.tolist(), physicsClientId=self.client)
+        states = p.getJointStates(self.body, self._joint_list, physicsClientId=self.client)
         return np.array([s[0] for s in states])
 
     def joint_velocities(self) -> np.ndarray:
@@ -494,9 +502,15 @@ class HumanHand:
     def camera_mount_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World pose of the first-person fisheye: +z optical axis (through the middle
         fingertip of the flat hand), +x image right, +y image down."""
-        return self._mounted(_camera_mount(self.params))
+        return self._mounted(self._mounts[0])
 
     def t265_mount_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World pose of the T265 on the back of the wrist, in T265 axes (+X right,
         +Y up, +Z back; it looks along -Z, forward over the fingers)."""
-        return self._mounted(t265_mount_in_wrist(self.params))
+        return self._mounted(self._mounts[1])
+
+    @cached_property
+    def _mounts(self) -> tuple[tuple, tuple]:
+        """(camera, T265) mounts in the wrist frame: fixed by ``params``, so worked out once
+        (a scipy rotation per 200 Hz pose sample cost more than the sample itself)."""
+        return _camera_mount(self.params), t265_mount_in_wrist(self.params)

@@ -70,8 +70,9 @@ def _splat(xy: np.ndarray, forces: np.ndarray, sigma: np.ndarray, geometry: PadG
 def _pad_forces(client: int, body: int, pad_link: int, contacts: list, cache: dict):
     """Elastic normal force of each body touching a pad.
 
-    Returns (pad position (3,), rotation (3,3), {other body: (force N, depths (n,),
-    contact points (n,3) world, forces (n,))}) - an empty dict when nothing penetrates.
+    Returns (pad position (3,), rotation (3,3), {other body: (force N, depths [n],
+    contact points [n x (3,)] world, forces [n])}) - an empty dict when nothing penetrates
+    (lists: they are only needed as arrays when a rim contact is splatted).
     """
     k_pad = _stiffness(client, body, pad_link, cache)
     if not np.isfinite(k_pad):
@@ -82,7 +83,7 @@ def _pad_forces(client: int, body: int, pad_link: int, contacts: list, cache: di
         return None, None, {}
     pos, quat = p.getLinkState(body, pad_link, computeForwardKinematics=True, physicsClientId=client)[4:6]
     rot, pos = _rotation(quat), np.asarray(pos)
-    nx, ny, nz = rot[:, 2]
+    nx, ny, nz = rot[:, 2].tolist()
     grouped: dict[int, list] = {}
     for c in contacts:  # a handful of points: plain Python beats small numpy arrays here
         k_other = _stiffness(client, c[2], c[4], cache)
@@ -94,7 +95,7 @@ def _pad_forces(client: int, body: int, pad_link: int, contacts: list, cache: di
         g[1].append(-c[8])
         g[2].append(c[5])
         g[3].append(f)
-    per_body = {b: (g[0], np.array(g[1]), np.array(g[2]), np.array(g[3])) for b, g in grouped.items()}
+    per_body = {b: tuple(g) for b, g in grouped.items()}
     return pos, rot, per_body
 
 
@@ -118,9 +119,9 @@ def _pad_shapes(client: int, pos: np.ndarray, rot: np.ndarray, per_body: dict,
     for b, (_, depth, points, forces) in per_body.items():
         w = geometry.upsample(np.where(hit_body == b, indent, 0.0).reshape(coarse))
         if w.sum() <= 0:
-            xy = ((points - pos) @ rot)[:, :2]
-            sigma = np.maximum(np.sqrt(_FINGERTIP_RADIUS_M * depth), min(geometry.pitch_m))
-            w = _splat(xy, forces, sigma, geometry)
+            xy = ((np.array(points) - pos) @ rot)[:, :2]
+            sigma = np.maximum(np.sqrt(_FINGERTIP_RADIUS_M * np.array(depth)), min(geometry.pitch_m))
+            w = _splat(xy, np.array(forces), sigma, geometry)
         shapes[b] = w / w.sum()
     return shapes
 
@@ -202,6 +203,9 @@ class HandPads:
             raise ConfigError(f"HandPads.refresh_every must be >= 1, got {refresh_every}")
         self.client, self.hand, self.geometry, self.refresh_every = client, hand, geometry, refresh_every
         self._shapes: dict[int, tuple[int, dict[int, np.ndarray]]] = {}  # pad -> (age, shapes)
+        self._own: dict = {}  # the hand's pad links' stiffness: the hand outlives this loop
+        for link in hand.pad_link.values():
+            _stiffness(client, hand.body, link, self._own)
         self.totals = np.zeros(len(FINGERS))
         """(5,) N per pad of the last :meth:`pressure`, summed as :func:`hand_touch` sums them."""
 
@@ -211,7 +215,10 @@ class HandPads:
         out = np.zeros((len(FINGERS), g.rows, g.cols))
         self.totals = np.zeros(len(FINGERS))
         by_link = _contacts_by_link(self.client, self.hand.body)
-        stiffness: dict = {}  # per call: body ids may be reused after removeBody
+        if not by_link:  # the hand touches nothing
+            self._shapes.clear()
+            return out
+        stiffness = dict(self._own)  # others' per call: body ids may be reused after removeBody
         for i, f in enumerate(FINGERS):
             link = self.hand.pad_link[f]
             rows = by_link.get(link)
@@ -356,15 +363,24 @@ class TactileSensorModel:
         self._last_ns: int | None = None
         self._seq = 0
         self._geometry = DEFAULT_GEOMETRY
+        # constants of the 1 kHz path, worked out once (the same numbers each sample)
+        self._decay = np.exp(-self._dt_s / c.hysteresis_tau_s)
+        self._walk_std = c.drift_counts_per_sqrt_s * np.sqrt(self._dt_s)
+        self._ghost_p = c.ghost_rate_hz * self._dt_s
+        self._buf = np.empty(TACTILE_SHAPE)
 
     # -------------------------------------------------------------- 1 kHz
-    def _offset(self, t_ns: int) -> np.ndarray:
+    def _offset(self, t_ns: int, walk_z: np.ndarray | None) -> np.ndarray:
+        """The offset of every taxel at ``t_ns`` (counts), stepping the drift's random walk
+        by ``walk_z`` ((5,) standard normals; None when the config has no drift)."""
         c = self.config
         off = self.bias_counts
         if c.warmup_counts > 0:
             off = off + self.warmup_amp * (1.0 - np.exp(-max(t_ns - self.t0_ns, 0) * 1e-9 / c.warmup_tau_s))
         if c.drift_counts_per_sqrt_s > 0:
-            self._walk += self.rng.normal(0.0, c.drift_counts_per_sqrt_s * np.sqrt(self._dt_s), self._walk.shape)
+            # = rng.normal(0, std, shape): numpy draws loc + scale * standard normal (loc = 0
+            # changes at most the sign of a zero, which no count can show)
+            self._walk += (self._walk_std * walk_z).reshape(self._walk.shape)
             off = off + self._walk
         return off
 
@@ -372,7 +388,10 @@ class TactileSensorModel:
         c = self.config
         if c.ghost_rate_hz <= 0:
             return None
-        for pad in np.flatnonzero(self.rng.random(TACTILE_SHAPE[0]) < c.ghost_rate_hz * self._dt_s):
+        onset = self.rng.random(TACTILE_SHAPE[0]) < self._ghost_p
+        if not self._ghosts and not onset.any():  # nearly every sample: no ghost
+            return None
+        for pad in np.flatnonzero(onset):
             g = self._geometry
             xy = self.rng.uniform(-0.5, 0.5, 2) * np.array([g.length_m, g.width_m])
             sigma = self.rng.uniform(1.0, 2.5) * min(g.pitch_m)
@@ -402,23 +421,34 @@ class TactileSensorModel:
         if f.shape != TACTILE_SHAPE:
             raise ValueError(f"expected true_force of shape {TACTILE_SHAPE}, got {f.shape}")
         c = self.config
-        f = np.maximum(f, 0.0)
+        f = np.maximum(f, 0.0, out=self._buf)
         total = f.sum(axis=(1, 2), keepdims=True)  # pad full scale: the sensing layer saturates
-        f = f * np.minimum(1.0, c.saturation_n / np.maximum(total, 1e-12))
+        sat = c.saturation_n
+        # the factor is 1 on every pad unless the most loaded one saturates (sat / x falls as x
+        # grows; a NaN takes the full path, as before)
+        if not sat / max(float(total.max()), 1e-12) >= 1.0:
+            f *= np.minimum(1.0, sat / np.maximum(total, 1e-12))
         if c.hysteresis > 0:  # unloading reads above loading: fading memory of the peak
-            self._peak = np.maximum(f, self._peak * np.exp(-self._dt_s / c.hysteresis_tau_s))
-            f = f + c.hysteresis * (self._peak - f)
+            peak = np.multiply(self._peak, self._decay, out=self._peak)
+            np.maximum(f, peak, out=peak)
+            f += c.hysteresis * (peak - f)
         ghost = self._ghost_force(t_true_ns)
         if ghost is not None:
-            f = f + ghost
-        counts = f * self.gain / NEWTONS_PER_COUNT + self._offset(t_true_ns)
-        if c.noise_std_counts > 0:
-            counts = counts + self.rng.normal(0.0, c.noise_std_counts, TACTILE_SHAPE)
-        counts = np.clip(np.rint(counts), 0, ADC_MAX).astype(np.int64)
+            f += ghost
+        # the drift's and the noise's normals in one draw, in the order they were drawn one by one
+        n_walk = self._walk.size if c.drift_counts_per_sqrt_s > 0 else 0
+        n_noise = f.size if c.noise_std_counts > 0 else 0
+        z = self.rng.standard_normal(n_walk + n_noise) if n_walk + n_noise else None
+        f *= self.gain
+        f /= NEWTONS_PER_COUNT
+        counts = f + self._offset(t_true_ns, None if z is None else z[:n_walk])
+        if n_noise:
+            counts += (c.noise_std_counts * z[n_walk:]).reshape(TACTILE_SHAPE)
+        counts = np.minimum(np.maximum(np.rint(counts, out=counts), 0, out=counts), ADC_MAX, out=counts)
         self._acc += counts
         self._n += 1
         self._last_ns = int(t_true_ns)
-        return counts
+        return counts.astype(np.int64)
 
     # -------------------------------------------------------------- 60 Hz
     def frame(self, device_ns: int | None = None) -> TactileFrame:

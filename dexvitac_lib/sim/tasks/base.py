@@ -22,6 +22,7 @@ Units: metres, seconds, newtons, radians; quaternions xyzw; world z up, table to
 """
 from __future__ import annotations
 
+import bisect
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -378,6 +379,9 @@ class GraspModel:
         the caller already has them."""
         if contacts is None:
             contacts = p.getContactPoints(bodyA=self.obj, bodyB=self.gripper, physicsClientId=self.client)
+        if not contacts and self.constraint is None:  # nothing touches, nothing held: most steps
+            self.squeeze_n = 0.0
+            return 0.0
         per_link: dict[int, list] = {}
         total = 0.0
         for c in contacts:
@@ -385,9 +389,12 @@ class GraspModel:
             if f <= 0:
                 continue
             total += f
-            acc = per_link.setdefault(c[4], [0.0, np.zeros(3)])
+            acc = per_link.setdefault(c[4], [0.0, 0.0, 0.0, 0.0])
             acc[0] += f
-            acc[1] = acc[1] + f * np.asarray(c[7])  # normal on B... from B to A: push on obj
+            n = c[7]  # normal on B... from B to A: push on obj
+            acc[1] += f * n[0]
+            acc[2] += f * n[1]
+            acc[3] += f * n[2]
         self.squeeze_n = total
         opposing = self._opposing(per_link, self.f_off if self.held else self.f_on)
         if self.held and not opposing:
@@ -401,7 +408,13 @@ class GraspModel:
 
     @staticmethod
     def _opposing(per_link: dict, threshold: float) -> bool:
-        strong = [(f, n / max(np.linalg.norm(n), 1e-12)) for f, n in per_link.values() if f > threshold]
+        """Two links of ``per_link`` ({link: [force N, force-weighted normal x, y, z]}) above
+        ``threshold`` N press from opposing sides."""
+        strong = []
+        for f, *n in per_link.values():
+            if f > threshold:
+                n = np.array(n)
+                strong.append((f, n / max(math.sqrt(n.dot(n)), 1e-12)))  # = np.linalg.norm(n)
         for i in range(len(strong)):
             for j in range(i + 1, len(strong)):
                 if float(strong[i][1] @ strong[j][1]) < -0.35:
@@ -504,6 +517,9 @@ class PinchFamily:
 
     def __init__(self, seps: np.ndarray, q: np.ndarray, mid: np.ndarray, axis: np.ndarray, fingers: tuple[str, ...]):
         self.seps, self.q, self.mid, self.axis, self.fingers = seps, q, mid, axis, fingers
+        self._seps = [float(v) for v in seps]  # for bisect in at(), called every step
+        # each segment's step, as at() interpolates it (the same differences, taken once)
+        self._dq, self._dmid, self._daxis = (np.diff(np.asarray(v), axis=0) for v in (q, mid, axis))
 
     @classmethod
     def for_hand(cls, hand, fingers: tuple[str, ...] = ("index",),
@@ -617,14 +633,17 @@ class PinchFamily:
 
     def at(self, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q (20,), mid (3,), axis (3,)) for pad separation ``s`` m (interpolated, clamped)."""
-        seps = self.seps
-        s = min(max(float(s), float(seps[0])), float(seps[-1]))
-        i = min(max(int(np.searchsorted(seps, s)) - 1, 0), len(seps) - 2)
+        seps = self._seps
+        s = min(max(float(s), seps[0]), seps[-1])
+        i = min(max(bisect.bisect_left(seps, s) - 1, 0), len(seps) - 2)  # = np.searchsorted(seps, s) - 1
         w = (s - seps[i]) / (seps[i + 1] - seps[i])
-        q = self.q[i] + w * (self.q[i + 1] - self.q[i])
-        mid = self.mid[i] + w * (self.mid[i + 1] - self.mid[i])
-        ax = self.axis[i] + w * (self.axis[i + 1] - self.axis[i])
+        q = self.q[i] + w * self._dq[i]
+        mid = self.mid[i] + w * self._dmid[i]
+        ax = self.axis[i] + w * self._daxis[i]
         return q, mid, ax / math.sqrt(float(ax @ ax))
+
+
+_EX = np.array([1.0, 0.0, 0.0])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -680,10 +699,11 @@ def series(*stiffness_n_m: float) -> float:
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """xyzw quaternion of a rotation matrix (Shepperd's method)."""
-    t = R[0, 0] + R[1, 1] + R[2, 2]
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R).tolist()  # floats: cheaper than numpy scalars
+    t = r00 + r11 + r22
     if t > 0:
         s = 2.0 * math.sqrt(t + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+        q = [(r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s]
     else:
         i = int(np.argmax(np.diag(R)))
         j, k = (i + 1) % 3, (i + 2) % 3
@@ -693,7 +713,7 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
         q[j] = (R[j, i] + R[i, j]) / s
         q[k] = (R[k, i] + R[i, k]) / s
     q = np.array(q)
-    return q / np.linalg.norm(q)
+    return q / math.sqrt(q.dot(q))  # = np.linalg.norm(q), without its overhead
 
 
 class Squeeze:
@@ -756,18 +776,31 @@ class PinchPose:
 
     def __init__(self, family: PinchFamily):
         self.family = family
+        self._frames: dict[bytes, np.ndarray] = {}  # (axis, forward) -> world pinch frame
+
+    def _world_frame(self, axis_world: np.ndarray, forward_world: np.ndarray) -> np.ndarray:
+        """(3, 3) columns: the unit axis, the forward direction made orthogonal to it, their
+        cross product. Cached: most tasks pinch along a fixed axis every step."""
+        a = np.asarray(axis_world, float)
+        f = np.asarray(forward_world, float)
+        key = a.tobytes() + f.tobytes()
+        Rw = self._frames.get(key)
+        if Rw is None:
+            a = a / math.sqrt(float(a @ a))
+            b = f - (f @ a) * a
+            b = b / math.sqrt(float(b @ b))
+            Rw = np.array([a, b, _cross(a, b)]).T
+            if len(self._frames) >= 64:  # an axis that changes every step: keep the cache small
+                self._frames.clear()
+            self._frames[key] = Rw
+        return Rw
 
     def command(self, target: np.ndarray, axis_world: np.ndarray, forward_world: np.ndarray,
                 s: float, extra_rot: np.ndarray | None = None) -> HandCommand:
         q, mid, ax = self.family.at(s)
-        a = np.asarray(axis_world, float)
-        a = a / math.sqrt(float(a @ a))
-        f = np.asarray(forward_world, float)
-        b = f - (f @ a) * a
-        b = b / math.sqrt(float(b @ b))
-        Rw = np.array([a, b, _cross(a, b)]).T
+        Rw = self._world_frame(axis_world, forward_world)
         a_h = ax
-        b_h = np.array([1.0, 0.0, 0.0]) - a_h[0] * a_h
+        b_h = _EX - a_h[0] * a_h
         b_h = b_h / math.sqrt(float(b_h @ b_h))
         Rh = np.array([a_h, b_h, _cross(a_h, b_h)]).T
         R = Rw @ Rh.T
