@@ -85,6 +85,13 @@ class CalibrationConfig:
         stop_fit_before_ms, stop_fit_after_ms: the same for a wrist stop (the hand comes
             down steadily for ~200 ms and rests 300 ms): the longer the steady spells in
             the window, the less the sensors' noise moves the knee.
+        camera_fit_before_ms, camera_fit_after_ms: the frames a wrist stop's camera lag is
+            fitted on, around its pose knee, ms: a stop's whole movement (the rise
+            starts ~550 ms before the landing, the hand rests 300 ms and rises back over
+            ~75 ms), short of the next segment (~650 ms after the landing).
+        camera_min_r2: least share of the image motion's variance at a stop that the
+            hand's displacement must explain for its camera lag to count (a clear
+            stop explains ~0.9).
         stop_travel_m: a landing whose wrist travelled more than this (m) in the 400 ms
             around it is a wrist stop (they come down ~4 cm), else a tap.
         min_events: fewest usable events per stream.
@@ -102,6 +109,9 @@ class CalibrationConfig:
     fit_after_ms: float = 90.0
     stop_fit_before_ms: float = 120.0
     stop_fit_after_ms: float = 200.0
+    camera_fit_before_ms: float = 560.0
+    camera_fit_after_ms: float = 400.0
+    camera_min_r2: float = 0.5
     stop_travel_m: float = 0.015
     min_events: int = 3
     max_ci_ms: float = 20.0
@@ -112,8 +122,10 @@ class CalibrationConfig:
     def __post_init__(self) -> None:
         if self.onset_n <= 0 or self.quiet_s <= 0 or self.hold_s <= 0 or self.max_latency_ms <= 0:
             raise ConfigError("CalibrationConfig: onset_n, quiet_s, hold_s and max_latency_ms must be positive")
+        if not 0.0 <= self.camera_min_r2 < 1.0:
+            raise ConfigError(f"CalibrationConfig: camera_min_r2 must be in [0, 1), got {self.camera_min_r2}")
         if min(self.fit_before_ms, self.fit_after_ms, self.stop_fit_before_ms, self.stop_fit_after_ms,
-               self.stop_travel_m) <= 0:
+               self.camera_fit_before_ms, self.camera_fit_after_ms, self.stop_travel_m) <= 0:
             raise ConfigError("CalibrationConfig: fit windows and stop_travel_m must be positive")
         if self.min_events < 2 or self.bootstrap < 100 or not 0.5 < self.ci < 1.0 or self.max_ci_ms <= 0:
             raise ConfigError("CalibrationConfig: need min_events >= 2, bootstrap >= 100, 0.5 < ci < 1, max_ci_ms > 0")
@@ -139,8 +151,8 @@ stop that keeps more is a smooth deceleration, fitted as one."""
 
 
 def fit_knee(t: np.ndarray, y: np.ndarray, lo: float, hi: float, step: float = 0.1,
-             settle_ms: Sequence[float] = (0.0,), kinds: Sequence[str] = ("dead", "sudden", "smooth")
-             ) -> tuple[float, float]:
+             settle_ms: Sequence[float] = (0.0,), kinds: Sequence[str] = ("dead", "sudden", "smooth"),
+             gap_ms: float = 0.0) -> tuple[float, float]:
     """When a steadily moving signal y(t) is stopped, by a least-squares fit of one of
 
         sudden:  y = a + b min(d, 0) + c h_D(max(d, 0)),  0 <= c / b <= MAX_KEPT
@@ -165,22 +177,24 @@ def fit_knee(t: np.ndarray, y: np.ndarray, lo: float, hi: float, step: float = 0
     pos = np.maximum(d, 0.0)
     before = np.minimum(d, 0.0)
     h = {D: (D * (1.0 - np.exp(-pos / D)) if D > 0 else pos) for D in settle_ms}
+    wt = (np.abs(d) >= gap_ms).astype(np.float64)  # (K, n) the samples each knee is fitted on
     models = [("dead", [before])] if "dead" in kinds else []
     models += [("sudden", [before, h[D]]) for D in settle_ms if "sudden" in kinds]
     models += [("smooth", [before + h[D]]) for D in settle_ms if D > 0 and "smooth" in kinds]
     best = (np.inf, float("nan"))
     for kind, cols in models:
         X = np.stack([np.ones_like(d)] + cols, axis=-1)  # (K, n, p)
-        XtX = np.einsum("kni,knj->kij", X, X) + 1e-9 * np.eye(X.shape[-1])
-        beta = np.linalg.solve(XtX, np.einsum("kni,n->ki", X, y)[..., None])[..., 0]
-        sse = ((np.einsum("kni,ki->kn", X, beta) - y[None]) ** 2).sum(axis=1)
+        XtX = np.einsum("kni,kn,knj->kij", X, wt, X) + 1e-9 * np.eye(X.shape[-1])
+        beta = np.linalg.solve(XtX, np.einsum("kni,kn,n->ki", X, wt, y)[..., None])[..., 0]
+        sse = (wt * (np.einsum("kni,ki->kn", X, beta) - y[None]) ** 2).sum(axis=1)
         if kind == "sudden":  # the remainder keeps b's sign and at most MAX_KEPT of it
             kept = beta[:, 2] / np.where(beta[:, 1] == 0, np.inf, beta[:, 1])
             sse = np.where((kept >= 0) & (kept <= MAX_KEPT), sse, np.inf)
         k = int(np.argmin(sse))
         if sse[k] < best[0]:
             best = (float(sse[k]), float(taus[k]))
-    return best[1], float(np.sqrt(best[0] / t.size)) if np.isfinite(best[0]) else float("inf")
+    n_fit = max(float(wt.sum(axis=1).min()), 1.0)
+    return best[1], float(np.sqrt(best[0] / n_fit)) if np.isfinite(best[0]) else float("inf")
 
 
 def _window(t: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -197,7 +211,8 @@ def _slopes(t: np.ndarray, y: np.ndarray, tau: float) -> tuple[float, float]:
 
 def stop_knee(t_ms: np.ndarray, pos: np.ndarray, around: float, cfg: CalibrationConfig, signed: bool = True,
               window: tuple[float, float] | None = None, settle_ms: Sequence[float] = SETTLE_MS,
-              kinds: Sequence[str] = ("dead", "sudden", "smooth")) -> tuple[float, float] | None:
+              kinds: Sequence[str] = ("dead", "sudden", "smooth"), gap_ms: float = 0.0
+              ) -> tuple[float, float] | None:
     """When a "moving steadily, then still" signal stops, near ``around`` (ms).
 
     Coarse: a window of [tau - fit_before, tau + fit_after] slides over +/- ``max_latency_ms``
@@ -222,7 +237,8 @@ def stop_knee(t_ms: np.ndarray, pos: np.ndarray, around: float, cfg: Calibration
     if best_tau is None:
         return None
     w = _window(t_ms, best_tau - lo_w, best_tau + hi_w)
-    tau, rms = fit_knee(t_ms[w], pos[w], best_tau - 12.0, best_tau + 12.0, settle_ms=settle_ms, kinds=kinds)
+    tau, rms = fit_knee(t_ms[w], pos[w], best_tau - 12.0, best_tau + 12.0, settle_ms=settle_ms, kinds=kinds,
+                        gap_ms=gap_ms)
     dt = float(np.median(np.diff(t_ms[w])))
     # a clear stop: the motion before it beats the fit's noise by far
     b1, _ = _slopes(t_ms[w], pos[w], tau)
@@ -311,21 +327,106 @@ def onset_fits(t_end_ms: np.ndarray, n_samples: np.ndarray, mean: np.ndarray, k:
 
 
 def image_motion(jpeg: Sequence[bytes]) -> np.ndarray:
-    """(M,) mean optical-flow magnitude (px) from frame k-1 to frame k (0 for the first
-    and undecodable frames). Dense flow (Farneback) grows in proportion to the image
-    displacement, unlike a frame difference, which saturates: a frame interval cut short
-    by the stop then counts for its true share of the motion."""
+    """(M,) median optical-flow magnitude (px) from frame k-1 to frame k (NaN for the
+    first frame and where a frame or its predecessor does not decode). Dense flow
+    (Farneback) grows in proportion to the image displacement, unlike a frame
+    difference, which saturates: a frame interval cut short by the stop counts for its
+    true share of the motion. The median over the pixels follows the background (the
+    mat): the fingers in view move on their own (taps, the pads settling after a
+    landing), but cover less than half the image."""
     import cv2
 
-    out = np.zeros(len(jpeg))
+    out = np.full(len(jpeg), np.nan)
     prev = None
     for k, data in enumerate(jpeg):  # one decode per frame is the unavoidable cost
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data is not None and len(data) else None
         if img is not None and prev is not None and prev.shape == img.shape:
             flow = cv2.calcOpticalFlowFarneback(prev, img, None, 0.5, 2, 9, 3, 5, 1.1, 0)
-            out[k] = float(np.linalg.norm(flow, axis=2).mean())
+            out[k] = float(np.median(np.linalg.norm(flow, axis=2)))
         prev = img
     return out
+
+
+def pose_track(t_ms: np.ndarray, position: np.ndarray, velocity: np.ndarray | None) -> np.ndarray:
+    """(N, 3) m: the T265's path, integrated from its reported velocity (trapezoids over
+    the stamps, ms) when it has one, else its position. The VIO reports a smooth
+    velocity from its filter, while its position carries ~0.5 mm of white noise per
+    sample (more in low-confidence bursts): as much as the hand moves in 2-3 ms. The
+    track's slow drift (the velocity's noise, integrated) is negligible over the ~1 s
+    the camera lag is fitted in."""
+    if velocity is None or velocity.shape != position.shape or not np.all(np.isfinite(velocity)):
+        return position
+    dt_s = np.diff(t_ms)[:, None] / 1e3
+    return np.concatenate([position[:1], position[0] + np.cumsum((velocity[1:] + velocity[:-1]) / 2 * dt_s, axis=0)])
+
+
+_POSE_GAP_MS = STREAMS["pose"].period_ns / 1e6
+"""A velocity at a T265 sample spans its neighbours (+/- one period), so the track's
+samples within one period of a stop are smoothed across it: the pose knee is fitted on
+the samples at least this far (ms) from it, where the track follows the motion."""
+
+
+def _lag_sse(t_cam: np.ndarray, motion: np.ndarray, frames: np.ndarray, t_pose: np.ndarray, track: np.ndarray,
+             lags: np.ndarray) -> np.ndarray:
+    """(L,) residual sum of squares of ``motion[k] ~ a + b |track(t_k - lag) - track(t_{k-1} - lag)|``
+    (b >= 0) over ``frames``, per lag of ``lags`` (ms)."""
+    y = motion[frames]
+    out = np.full(lags.size, np.inf)
+    for i, lag in enumerate(lags):
+        ends = [np.stack([np.interp(t_cam[f] - lag, t_pose, track[:, j]) for j in range(3)], axis=-1)
+                for f in (frames, frames - 1)]
+        d = np.linalg.norm(ends[0] - ends[1], axis=1)
+        X = np.stack([np.ones_like(d), d], axis=1)
+        beta = np.linalg.lstsq(X, y, rcond=None)[0]
+        if beta[1] > 0:
+            out[i] = float(((X @ beta - y) ** 2).sum())
+    return out
+
+
+def camera_lag(t_cam: np.ndarray, motion: np.ndarray, t_pose: np.ndarray, track: np.ndarray, knee_ms: float,
+               cfg: CalibrationConfig) -> float | None:
+    """How far the camera's frames lag the pose's samples of the same instants (ms), at
+    one wrist stop whose pose knee is at ``knee_ms``.
+
+    A frame is a snapshot: the image motion from frame k-1 to frame k is the camera's
+    displacement between the two instants, which the T265 on the same hand measured.
+    So ``motion`` (:func:`image_motion`) is regressed on the displacement of ``track``
+    (:func:`pose_track`) between the frames' stamps shifted by a candidate lag (a scale
+    per stop, for the mat's distance, and an offset, the flow's noise floor), and the lag
+    with the least residual wins: 1 ms steps over +/- ``max_latency_ms``, then 0.1 ms.
+    Every frame interval of the stop's whole movement (the lift, the steady descent, the
+    landing, the rise back; ``camera_fit_before_ms`` / ``camera_fit_after_ms`` around the
+    knee) contributes, and the intervals cut by a start or a stop place it within the
+    16.7 ms frame.
+
+    Args:
+        t_cam: (M,) frame stamps, ms (de-jittered host clock); motion: (M,) px, NaN where
+            unknown; t_pose: (N,) pose stamps, ms (same clock); track: (N, 3) m.
+    Returns:
+        the lag (camera stamp minus pose stamp of the same instant, ms), or None when the
+        image motion does not follow the hand's (fewer than 10 frames, or the
+        displacement explains less than ``camera_min_r2`` of the motion's variance).
+    """
+    lags = np.arange(-cfg.max_latency_ms, cfg.max_latency_ms + 0.5, 1.0)
+    best = None
+    for centre in (0.0, None):  # the window around the knee, then around the knee shifted by the coarse lag
+        shift = centre if centre is not None else best
+        frames = np.flatnonzero((t_cam >= knee_ms + shift - cfg.camera_fit_before_ms)
+                                & (t_cam <= knee_ms + shift + cfg.camera_fit_after_ms))
+        frames = frames[(frames > 0) & np.isfinite(motion[frames])]
+        frames = frames[(t_cam[frames - 1] - lags.max() >= t_pose[0]) & (t_cam[frames] - lags.min() <= t_pose[-1])]
+        if frames.size < 10:
+            return None
+        if centre is None:
+            lags = np.arange(best - 2.0, best + 2.05, 0.1)
+        sse = _lag_sse(t_cam, motion, frames, t_pose, track, lags)
+        if not np.isfinite(sse).any():
+            return None
+        best = float(lags[int(np.argmin(sse))])
+    y = motion[frames]
+    if 1.0 - float(sse.min()) / max(float(((y - y.mean()) ** 2).sum()), 1e-12) < cfg.camera_min_r2:
+        return None
+    return best
 
 
 # --------------------------------------------------------------------------- events
@@ -441,15 +542,13 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
     cam_motion = None
     if cam is not None and "camera" in ms and "jpeg" in cam.fields and len(cam) > 10:
         co = np.argsort(ms["camera"], kind="stable")
-        motion = image_motion(np.asarray(cam.fields["jpeg"], object)[co])
-        # accumulated image motion: position-like, once the flow magnitude's noise floor
-        # (what a still image shows: its 10th percentile, the routine rests the hand
-        # most of the time) is taken off
-        cam_motion = (ms["camera"][co], np.cumsum(motion - np.percentile(motion, 10)))
+        cam_motion = (ms["camera"][co], image_motion(np.asarray(cam.fields["jpeg"], object)[co]))
     if pose is not None and "pose" in ms:
         po = np.argsort(ms["pose"], kind="stable")
         t_pose = ms["pose"][po]
         p_pos = np.asarray(pose.fields["position"], np.float64)[po]
+        p_track = pose_track(t_pose, p_pos, np.asarray(pose.fields["linear_velocity"], np.float64)[po]
+                             if "linear_velocity" in pose.fields else None)
     if glove is not None and "glove" in ms:
         go = np.argsort(ms["glove"], kind="stable")
         t_glove = ms["glove"][go]
@@ -482,7 +581,7 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
         if kind == "stop":  # its knees after the loop
             w = _window(t_pose, around - cfg.max_latency_ms - 100, around + cfg.max_latency_ms)
             axis = np.linalg.svd(p_pos[w] - p_pos[w].mean(axis=0), full_matrices=False)[2][0]
-            along = p_pos @ axis
+            along = p_track @ axis
         # only the pads that land carry the onset: their own force is the cleaner signal
         # (every other pad adds only its noise and its ghosts; a tap loads one pad, the
         # pitched hand's stop one or two)
@@ -497,17 +596,18 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
         events.append(Event(kind, finger, knees))
         onset_by_event.append(fits)
     # The knees of the wrist stops: the pose (200 Hz) with any stop model; the camera's
-    # 60 Hz frames cannot tell a later knee from a quicker braking, so its knees use the
-    # hand's braking time constant (BRAKING_MS).
+    # is the pose's knee plus the camera's lag behind the pose over the stop's movement
+    # (a knee fitted to 60 Hz image motion alone is pulled late by the fingers, which
+    # keep moving in view after the wrist stops).
     for j, around, y in stop_signals:
-        fit = stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window)
-        if fit is not None:
-            events[j].knees_ms["pose"] = fit[0]
+        fit = stop_knee(t_pose, y, around, cfg, signed=False, window=stop_window, gap_ms=_POSE_GAP_MS)
+        if fit is None:
+            continue
+        events[j].knees_ms["pose"] = fit[0]
         if cam_motion is not None:
-            fit = stop_knee(cam_motion[0], cam_motion[1], around, cfg, window=stop_window, settle_ms=(BRAKING_MS,),
-                            kinds=("smooth",))
-            if fit is not None:
-                events[j].knees_ms["camera"] = fit[0]
+            lag = camera_lag(cam_motion[0], cam_motion[1], t_pose, p_track, fit[0], cfg)
+            if lag is not None:
+                events[j].knees_ms["camera"] = fit[0] + lag
     # The pads' loading shape is shared by all landings of a kind: picked by the summed
     # residual. A frame mean cannot tell a landing's instant from its shape within the
     # frame; for a tap (the press builds up) the signs settle it, for a wrist stop the
