@@ -46,6 +46,53 @@ def test_fit_knee_finds_a_stop_between_samples():
     assert abs(tau - 42.3) < 1.0
 
 
+def _stop_movement(t_ms: np.ndarray, land_ms: float) -> np.ndarray:
+    """(N, 3) m: a wrist stop's movement (as the routine's): rise 15 mm over 75 ms, wait,
+    come down 40 mm at 0.2 m/s, land (braked over 5 ms), rest 300 ms, rise back 15 mm."""
+    v = 0.2e-3  # m/ms
+    d = t_ms - land_ms
+    z = np.where(d < 0, np.clip(-d, 0, 200.0) * v, -v * 5.0 * (1 - np.exp(-np.maximum(d, 0) / 5.0)))
+    z += np.clip(d + 550.0, 0, 75.0) * v - 15e-3 + np.clip(d - 300.0, 0, 75.0) * v  # the lifts
+    return np.stack([0.1 * z, np.zeros_like(z), z], axis=1)
+
+
+@pytest.mark.parametrize("lag_ms", [-37.3, 0.0, 61.8])
+def test_camera_lag_from_image_motion_against_the_pose(lag_ms):
+    """Snapshot frames at 60 Hz (random phase) whose image motion is proportional to the
+    hand's displacement since the previous frame, stamped ``lag_ms`` later than the pose
+    samples of the same instants: the regression finds the lag to a fraction of a ms,
+    though a frame spans 16.7 ms, and a fixed ghost motion (fingers) does not move it."""
+    rng = np.random.default_rng(int(abs(lag_ms) * 10))
+    cfg = calibration.CalibrationConfig()
+    land = 1000.0 + rng.uniform(0, 5)
+    t_pose = np.arange(0.0, 2000.0, 5.0) + rng.uniform(0, 5)
+    t_true = np.arange(0.0, 2000.0, 1e3 / 60) + rng.uniform(0, 16.7)
+    pos = _stop_movement(t_true, land)
+    motion = 900.0 * np.r_[np.nan, np.linalg.norm(np.diff(pos, axis=0), axis=1)]  # px, ~3 px per frame descending
+    motion += 0.05 * rng.standard_normal(motion.size) + 0.3 * ((t_true > land) & (t_true < land + 200))
+    lag = calibration.camera_lag(t_true + lag_ms, motion, t_pose, _stop_movement(t_pose, land), land, cfg)
+    assert lag is not None and abs(lag - lag_ms) <= 0.5, lag
+
+
+def test_camera_lag_refuses_motion_that_does_not_follow_the_hand():
+    rng = np.random.default_rng(0)
+    t_pose = np.arange(0.0, 2000.0, 5.0)
+    t_cam = np.arange(0.0, 2000.0, 1e3 / 60)
+    motion = np.abs(rng.standard_normal(t_cam.size))  # the image moves, but not with the hand
+    assert calibration.camera_lag(t_cam, motion, t_pose, _stop_movement(t_pose, 1000.0), 1000.0,
+                                  calibration.CalibrationConfig()) is None
+
+
+def test_pose_track_integrates_the_velocity():
+    t = np.arange(0.0, 2000.0, 5.0)
+    pos = _stop_movement(t, 1000.0)
+    vel = np.gradient(pos, t / 1e3, axis=0)  # m/s
+    noisy = pos + np.random.default_rng(0).normal(0, 0.5e-3, pos.shape)
+    track = calibration.pose_track(t, noisy, vel)
+    assert np.abs(track - track[0] - (pos - pos[0])).max() < 0.3e-3  # smoothed at the corners only
+    assert calibration.pose_track(t, noisy, None) is noisy
+
+
 def _frame_means(t0: float, phase: float, profile, base: float = 8.0, noise: float = 0.03, seed: int = 0):
     """60 Hz tactile frame means (16/17 samples of 1 ms) of a landing at ``t0`` ms whose
     force after landing is ``profile(tau)`` (N), the frames' grid shifted by ``phase`` ms."""
@@ -115,13 +162,24 @@ def test_latencies_near_truth_on_random_rigs(rigs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue #16's 2 ms is not met on every rig: the glove errs by +2.13 ms on "
-                   "random rig 12 (a tap's knee from the glove's 0.4 deg noise at 120 Hz is uncertain by ~4 ms, so "
-                   "the median of 15 taps by ~1.3 ms); over rigs 11-15 (tests/benchmarks/test_bench_calibration.py) "
-                   "|error| median / max: glove 0.62 / 2.13, pose 0.82 / 2.18, camera 3.41 / 4.89 ms")
-def test_latencies_within_2ms_of_truth_on_random_rigs(rigs):
+def test_pose_latency_within_2ms_of_truth_on_random_rigs(rigs):
+    """Issue #16's 2 ms for the pose (the camera's, chained through the pose, is asserted
+    by notebook 02b and measured over rigs 11-15 and 17-20 by the benchmark: at most 1.56 ms)."""
     for rig, s, err, _ in _errors_ms(rigs):
-        assert abs(err) <= 2.0, f"{rig} {s}: error {err:+.2f} ms"
+        if s == "pose":
+            assert abs(err) <= 2.0, f"{rig} {s}: error {err:+.2f} ms"
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue #16's 2 ms is not met by the glove on every rig: it errs by +2.13 ms "
+                   "on random rig 12 (a tap's knee from the glove's 0.4 deg noise at 120 Hz is uncertain by ~4 ms, so "
+                   "the median of 15 taps by ~1.3 ms); over rigs 11-15 and 17-20 (tests/benchmarks/"
+                   "test_bench_calibration.py) |error| median / max: glove 1.09 / 2.13, pose 0.40 / 0.77, "
+                   "camera 0.97 / 1.56 ms")
+def test_glove_latency_within_2ms_of_truth_on_random_rigs(rigs):
+    for rig, s, err, _ in _errors_ms(rigs):
+        if s == "glove":
+            assert abs(err) <= 2.0, f"{rig} {s}: error {err:+.2f} ms"
 
 
 @pytest.mark.slow

@@ -36,7 +36,7 @@ def event_signals(episode: Episode, events: Sequence[Event], t0_ns: int, window_
             series["pose"] = (ms["pose"], -np.linalg.norm(pos - pos[0], axis=1))
         if ev.kind == "stop" and "camera" in ms:
             if motion is None:
-                motion = np.cumsum(image_motion(episode.streams["camera"].fields["jpeg"]))
+                motion = np.nancumsum(image_motion(episode.streams["camera"].fields["jpeg"]))
             series["camera"] = (ms["camera"], motion)
         for s, (t, y) in series.items():
             w = (t > c - window_ms) & (t < c + window_ms)

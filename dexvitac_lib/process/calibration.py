@@ -15,16 +15,19 @@ Events (one per landing of the hand on the table, found from the tactile stream)
   per landing.
 * **glove** (a tap) - the tapping finger's knuckle flexion (MCP stretch) rises at a
   steady rate and stops when the table stops the fingertip: the knee of the angle.
-* **pose** (a wrist stop) - the T265 position along its motion moves steadily and stops
-  when the hand lands: the knee of the position.
-* **camera** (a wrist stop) - the wrist camera's image stops moving: the knee of the
-  accumulated image motion (:func:`image_motion`, mean optical flow), position-like.
+* **pose** (a wrist stop) - the T265's track along its motion (integrated from its
+  reported velocity, :func:`pose_track`: its position is noisy) moves steadily and stops
+  when the hand lands: the knee of the track.
+* **camera** (a wrist stop) - the wrist camera sees the hand's movement: the image
+  motion between consecutive frames (:func:`image_motion`, median optical flow) follows
+  the T265's displacement between the frames' instants; the lag that makes them agree
+  best over the stop's whole movement (:func:`camera_lag`), added to the pose's knee.
 
 Each knee is a least-squares fit of steady motion that stops (settling over a few ms,
 :func:`fit_knee`) on the de-jittered host stamps (``sync.fit_clock``: a line through
 host vs device stamps), in a short window around a coarse detection (:func:`stop_knee`).
 Per event and stream the lag of the knee behind the tactile onset is one latency
-sample (the camera's: its lag behind the pose's knee at the same stop, plus the pose's
+sample (the camera's: its lag behind the pose at the same stop, plus the pose's
 latency); the stream's latency is their median (robust to a missed or doubled event) and
 its confidence interval a bootstrap over the events. Clock drift of every device
 against the host comes from the host-vs-device clock lines (:func:`drift_ppm`).
@@ -142,9 +145,9 @@ BRAKING_MS = 5.0
 """Time constant with which a landing hand is braked (ms), a property of the pads, the
 hand and the arm's compliance, not of the rig's clocks, so measured once on the bench:
 on the simulated rig the 1 kHz pad force after a wrist stop's impact peak and the hand's
-speed both relax by ~0.65 per 2 ms (4.5-5 ms). Neither the 60 Hz tactile frame means nor
-the camera's frames nor the T265's noisy positions can tell it from a shift of the
-landing's instant (their summed residuals are flat over 1-6 ms), so it is not fitted."""
+speed both relax by ~0.65 per 2 ms (4.5-5 ms). The 60 Hz tactile frame means cannot tell
+it from a shift of the landing's instant (their summed residuals are flat over 1-6 ms),
+so it is not fitted."""
 MAX_KEPT = 0.5
 """Largest share of the speed a sudden stop keeps at once (the rest fades over D); a
 stop that keeps more is a smooth deceleration, fitted as one."""
@@ -163,7 +166,9 @@ def fit_knee(t: np.ndarray, y: np.ndarray, lo: float, hi: float, step: float = 0
     0, and what is left fades over D - a fingertip hitting the table - or the whole
     speed fades over D - a hand braked by the pads), with tau on a grid of ``step`` over
     [lo, hi] and D over ``settle_ms`` (``kinds``: which models; "dead" is sudden with
-    c = 0). ``tau`` is the instant the motion was first checked (the contact).
+    c = 0). ``tau`` is the instant the motion was first checked (the contact). Samples
+    within ``gap_ms`` of a candidate tau are left out of its fit (a signal smoothed
+    across the stop, e.g. an integrated velocity, follows the model only outside it).
 
     Returns:
         (tau, rms residual); (nan, inf) with fewer than 5 points.
@@ -219,7 +224,7 @@ def stop_knee(t_ms: np.ndarray, pos: np.ndarray, around: float, cfg: Calibration
     (2 ms steps); the stop is where the two-slope fit inside it moves most before and
     least after (score = slope before - 3 |slope after|; ``signed``: only motion in the
     positive direction counts; ``window``: (before, after) ms, default the taps'). Then
-    :func:`fit_knee` (with ``settle_ms`` and ``kinds``) refines it to 0.1 ms.
+    :func:`fit_knee` (with ``settle_ms``, ``kinds`` and ``gap_ms``) refines it to 0.1 ms.
 
     Returns: (the knee ms, the fit's residual sum of squares), or None when nothing
     moved clearly (score below 4 noise slopes) or too few samples.
@@ -353,7 +358,13 @@ def pose_track(t_ms: np.ndarray, position: np.ndarray, velocity: np.ndarray | No
     velocity from its filter, while its position carries ~0.5 mm of white noise per
     sample (more in low-confidence bursts): as much as the hand moves in 2-3 ms. The
     track's slow drift (the velocity's noise, integrated) is negligible over the ~1 s
-    the camera lag is fitted in."""
+    the knees and the camera lag are fitted in. The velocity is taken as time-aligned
+    with the position (the simulated T265's is the difference of its neighbouring
+    poses; a real T265's filtered velocity should be checked against its position once).
+
+    Args:
+        t_ms: (N,) stamps, ms, increasing; position: (N, 3) m; velocity: (N, 3) m/s or None.
+    """
     if velocity is None or velocity.shape != position.shape or not np.all(np.isfinite(velocity)):
         return position
     dt_s = np.diff(t_ms)[:, None] / 1e3
