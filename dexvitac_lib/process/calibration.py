@@ -93,8 +93,8 @@ class CalibrationConfig:
             starts ~550 ms before the landing, the hand rests 300 ms and rises back over
             ~75 ms), short of the next segment (~650 ms after the landing).
         camera_min_r2: least share of the image motion's variance at a stop that the
-            hand's displacement must explain for its camera lag to count (a clear
-            stop explains ~0.9).
+            hand's displacement must explain for its camera lag to count (the
+            simulated rig's stops, 32 px camera: 0.74-0.86).
         stop_travel_m: a landing whose wrist travelled more than this (m) in the 400 ms
             around it is a wrist stop (they come down ~4 cm), else a tap.
         min_events: fewest usable events per stream.
@@ -380,7 +380,8 @@ the samples at least this far (ms) from it, where the track follows the motion."
 def _lag_sse(t_cam: np.ndarray, motion: np.ndarray, frames: np.ndarray, t_pose: np.ndarray, track: np.ndarray,
              lags: np.ndarray) -> np.ndarray:
     """(L,) residual sum of squares of ``motion[k] ~ a + b |track(t_k - lag) - track(t_{k-1} - lag)|``
-    (b >= 0) over ``frames``, per lag of ``lags`` (ms)."""
+    over ``frames``, per lag of ``lags`` (ms); inf where the fit has b <= 0 (the image
+    would move less the more the hand does)."""
     y = motion[frames]
     out = np.full(lags.size, np.inf)
     for i, lag in enumerate(lags):
