@@ -96,7 +96,12 @@ class CalibrationConfig:
             hand's displacement must explain for its camera lag to count (the
             simulated rig's stops, 32 px camera: 0.74-0.86).
         stop_travel_m: a landing whose wrist travelled more than this (m) in the 400 ms
-            around it is a wrist stop (they come down ~4 cm), else a tap.
+            around it is a wrist stop (they come down ~4 cm) unless its finger flexed
+            (``tap_flex_deg``), else a tap.
+        tap_flex_deg: a landing whose finger's knuckle flexion (glove MCP stretch, 5-95
+            percentile range in that window) spans more than this (deg) is a tap: a
+            tap flexes it by 14-33 deg on the simulated rigs, a wrist stop leaves it
+            still (1-1.6 deg, the glove's noise and drift).
         min_events: fewest usable events per stream.
         max_ci_ms: widest accepted confidence interval, ms. A landing's sub-frame
             tactile onset is uncertain by a few ms, so 6-12 events give intervals of
@@ -116,6 +121,7 @@ class CalibrationConfig:
     camera_fit_after_ms: float = 400.0
     camera_min_r2: float = 0.5
     stop_travel_m: float = 0.015
+    tap_flex_deg: float = 6.0
     min_events: int = 3
     max_ci_ms: float = 20.0
     bootstrap: int = 2000
@@ -128,8 +134,8 @@ class CalibrationConfig:
         if not 0.0 <= self.camera_min_r2 < 1.0:
             raise ConfigError(f"CalibrationConfig: camera_min_r2 must be in [0, 1), got {self.camera_min_r2}")
         if min(self.fit_before_ms, self.fit_after_ms, self.stop_fit_before_ms, self.stop_fit_after_ms,
-               self.camera_fit_before_ms, self.camera_fit_after_ms, self.stop_travel_m) <= 0:
-            raise ConfigError("CalibrationConfig: fit windows and stop_travel_m must be positive")
+               self.camera_fit_before_ms, self.camera_fit_after_ms, self.stop_travel_m, self.tap_flex_deg) <= 0:
+            raise ConfigError("CalibrationConfig: fit windows, stop_travel_m and tap_flex_deg must be positive")
         if self.min_events < 2 or self.bootstrap < 100 or not 0.5 < self.ci < 1.0 or self.max_ci_ms <= 0:
             raise ConfigError("CalibrationConfig: need min_events >= 2, bootstrap >= 100, 0.5 < ci < 1, max_ci_ms > 0")
 
@@ -585,6 +591,14 @@ def find_events(episode: Episode, config: CalibrationConfig | None = None) -> tu
                 q = max(2, w.size // 8)
                 travel = np.linalg.norm(np.median(p_pos[w[:q]], axis=0) - np.median(p_pos[w[-q:]], axis=0))
                 kind = "stop" if travel > cfg.stop_travel_m else "tap"
+        if kind == "stop" and glove is not None and "glove" in ms:
+            # The wrist's travel window (wide: the pose's latency is not known yet) can
+            # catch the hand rising back after the previous stop when a tap follows it
+            # closely (a quick operator); the landing finger's knuckle tells: it flexes
+            # in a tap and stays still in a stop.
+            w = _window(t_glove, around - cfg.max_latency_ms - 100, around + cfg.max_latency_ms)
+            if w.size > 10 and np.ptp(np.percentile(ergo[w, _KNUCKLE[finger]], [5, 95])) > cfg.tap_flex_deg:
+                kind = "tap"
         if kind == "tap" and glove is not None and "glove" in ms:
             # deg, rises as the finger goes down; the table stops the fingertip at once
             fit = stop_knee(t_glove, ergo[:, _KNUCKLE[finger]], around, cfg, kinds=("dead", "sudden"))
