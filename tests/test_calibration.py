@@ -23,9 +23,12 @@ HALF_FRAME_MS = 1e3 / 120
 
 @pytest.fixture(scope="module")
 def rigs(tmp_path_factory):
-    """Two random rigs, each with a calibration recording and a held-out task episode."""
+    """Three random rigs, each with a calibration recording and a held-out task episode.
+    Rig 16's operator is quick: each cycle's first tap (the index) lands ~0.6 s after the
+    last wrist stop, so the wrist's travel window around it catches that stop's rise
+    back (it was taken for a wrist stop until the glove's knuckle flexion told them apart)."""
     out = []
-    for seed in (11, 12):
+    for seed in (11, 12, 16):
         root = tmp_path_factory.mktemp(f"rig{seed}")
         cfg = random_rig(seed)
         run_episode("calibration", seed, root / "cal", camera=False, config=cfg)  # 12 wrist stops, 16 taps
@@ -164,7 +167,7 @@ def test_latencies_near_truth_on_random_rigs(rigs):
 @pytest.mark.slow
 def test_pose_latency_within_2ms_of_truth_on_random_rigs(rigs):
     """Issue #16's 2 ms for the pose (the camera's, chained through the pose, is asserted
-    by notebook 02b and measured over rigs 11-15 and 17-20 by the benchmark: at most 1.56 ms)."""
+    by notebook 02b and measured over rigs 11-20 by the benchmark: at most 1.69 ms)."""
     for rig, s, err, _ in _errors_ms(rigs):
         if s == "pose":
             assert abs(err) <= 2.0, f"{rig} {s}: error {err:+.2f} ms"
@@ -172,10 +175,10 @@ def test_pose_latency_within_2ms_of_truth_on_random_rigs(rigs):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue #16's 2 ms is not met by the glove on every rig: it errs by +2.13 ms "
-                   "on random rig 12 (a tap's knee from the glove's 0.4 deg noise at 120 Hz is uncertain by ~4 ms, so "
-                   "the median of 15 taps by ~1.3 ms); over rigs 11-15 and 17-20 (tests/benchmarks/"
-                   "test_bench_calibration.py) |error| median / max: glove 1.09 / 2.13, pose 0.40 / 0.77, "
-                   "camera 0.97 / 1.56 ms")
+                   "on random rig 12 (a tap's knee from the glove's 0.4 deg noise at 120 Hz is uncertain by ~2.5-3 ms, "
+                   "its tactile onset by ~1-2 ms, so the median of 15 taps by ~1 ms); over rigs 11-20 (tests/"
+                   "benchmarks/test_bench_calibration.py) |error| median / max: glove 0.86 / 2.13, pose 0.43 / 0.77, "
+                   "camera 1.01 / 1.69 ms")
 def test_glove_latency_within_2ms_of_truth_on_random_rigs(rigs):
     for rig, s, err, _ in _errors_ms(rigs):
         if s == "glove":

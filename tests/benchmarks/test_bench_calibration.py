@@ -5,12 +5,12 @@ camera refined per episode around it (``SyncConfig.prior_ns``, as ``align --meth
 --calibration`` does). Each held-out row also gives the p95 of the same alignment with the
 *true* latencies: the floor that nearest-frame matching and the jitter leave.
 
-Measured (32 px camera): |estimate error| max over rigs 11-15 glove 2.13, pose 0.77, camera
-1.34 ms; over rigs 17-20 glove 1.66, pose 0.76, camera 1.56 ms. Camera held-out p95 <= 8.3
-ms on 3 of 5 rigs (11-15; 9.0 ms on rigs 11 and 12, whose floor is 8.0 and 7.7 ms: a
-camera error of ~1 ms moves a few matches to the next frame) and on 4 of 4 (17-20); glove
-and pose on every rig. The per-episode refinement kept the prior on every rig. Rig 16's
-calibration is refused (pose and camera events too inconsistent).
+Measured (32 px camera; ``DEXVITAC_CAL_RIGS=11:16`` 195 s and ``16:21`` 149 s): |estimate
+error| max over rigs 11-15 glove 2.13, pose 0.77, camera 1.34 ms; over rigs 16-20 glove
+1.66, pose 0.76, camera 1.69 ms. Camera held-out p95 <= 8.3 ms on 3 of 5 rigs (11-15; 9.0
+ms on rigs 11 and 12, whose floor is 8.0 and 7.7 ms: a camera error of ~1 ms moves a few
+matches to the next frame) and on 4 of 5 (16-20; 10.0 ms on rig 16, floor 8.0 ms); glove
+and pose on every rig. The per-episode refinement kept the prior on every rig.
 
 Run ``nice -n 10 python -m pytest tests/benchmarks/test_bench_calibration.py -m benchmarks -s``
 (``DEXVITAC_CAL_RIGS=11:16`` picks the rig seeds, ``DEXVITAC_CAL_CAMERA=32`` the camera
