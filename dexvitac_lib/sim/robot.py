@@ -135,24 +135,48 @@ class HandServoConfig:
             linkage (plastic rods, pins) and backlash. Not published: 2 N/mm is our estimate
             (a 3 N press sinks 1.5 mm, the order of the +-0.2 mm repeatability times the
             linkage's lever ratio ~5 plus play).
-        force_gain: FTF force loop (force-target actions) closure rate per newton of error,
-            rad/(N s). With the pads' ~12 kN/m contact stiffness at a ~0.08 m lever (about
-            1 kN/rad) 0.05 gives a ~20 ms time constant, under the 60 Hz action period.
-        contact_n: a pad reading above this (N) is in contact (the force loop engages).
+        compliance_lag_s: time constant of the linkage's deflection following the load, s.
+            The 2 N/mm linkage against the finger's ~20 g effective mass rings at
+            sqrt(k/m) ~ 300 rad/s, i.e. it settles in a few ms; 5 ms is that order and keeps
+            the torque -> deflection -> torque loop's gain under 1 per 1 ms step.
+        force_gain_m_per_n_s: FTF force loop (force-target actions): how fast the pad
+            closes per newton of force error, m/(N s) at the pad (divided by each
+            actuator's lever to rad). The stiffest load a pad meets is a rigid face: the 2 N/mm
+            linkage in series with the pad's 4 x 6 kN/m contact points, ~1.8 kN/m; 0.035
+            crosses over there at ~65 rad/s, where the 5 ms compliance lag costs 18 deg
+            (phase margin > 70 deg). The softest load, the pipette bulb's 450 N/m jaw, then
+            settles with a ~60 ms time constant, inside its 0.6-0.9 s hold. (The previous
+            0.05 rad/(N s), 4 mm/(N s) at the pad, gave 0.2-0.8 s on the bulb.)
+        max_close_m_s: the force loop's pad speed limit, m/s: a pad whose target is set before
+            it touches closes towards the contact at most this fast (FTF closes the gripper
+            until the sensed force reaches the target) - 0.5 mm per 60 Hz action period, so a
+            pad a few mm short of its retargeted contact reaches it within ~0.1-0.2 s.
+        max_offset_rad: bound of the loop's actuator offset (anti-windup): 0.2 rad moves a
+            pad ~15 mm, more than the retargeting's fingertip error (6 mm) plus the linkage's
+            deflection at a 5 N threshold (2.5 mm).
+        target_min_n: a pad's force target is acted on above this (N): the retargeting's
+            contact threshold on the denoised tactile (``ContactConfig.contact_n``).
+        contact_n: a pad reading above this (N) is in contact.
     """
 
     force_limit: bool = True
     force_set: int | tuple[int, ...] = 400
     compliance_n_per_mm: float = 2.0
-    force_gain: float = 0.05
+    compliance_lag_s: float = 0.005
+    force_gain_m_per_n_s: float = 0.035
+    max_close_m_s: float = 0.03
+    max_offset_rad: float = 0.2
+    target_min_n: float = 0.3
     contact_n: float = 0.1
 
     def __post_init__(self) -> None:
         fs = np.atleast_1d(np.asarray(self.force_set))
         if np.any(fs < 0) or np.any(fs > FORCE_SET_MAX):
             raise ConfigError(f"HandServoConfig.force_set must lie in 0..{FORCE_SET_MAX}, got {self.force_set}")
-        if self.compliance_n_per_mm < 0 or self.force_gain < 0 or self.contact_n <= 0:
-            raise ConfigError("HandServoConfig: compliance_n_per_mm, force_gain >= 0 and contact_n > 0 required")
+        if min(self.compliance_n_per_mm, self.force_gain_m_per_n_s, self.target_min_n) < 0 or \
+                min(self.contact_n, self.compliance_lag_s, self.max_close_m_s, self.max_offset_rad) <= 0:
+            raise ConfigError("HandServoConfig: compliance_n_per_mm, force_gain_m_per_n_s, target_min_n >= 0 and "
+                              "contact_n, compliance_lag_s, max_close_m_s, max_offset_rad > 0 required")
 
 
 @dataclass(frozen=True)
@@ -403,6 +427,7 @@ class RobotPlatform:
         self._finger_act = {f: acts.index(a) for f, a in FINGER_ACTUATOR.items()
                             if a in acts and f in self.hand.pad_link}
         self._force_offset = np.zeros(len(acts))
+        self._comp_offset = np.zeros(len(acts))
         self._arm_offset_q = np.zeros(len(self.joints))
         self._ctrl_k = 0
         self._adm_every = (max(1, int(round(1.0 / (admittance.rate_hz * self._dt_ns * 1e-9))))
@@ -441,6 +466,23 @@ class RobotPlatform:
                 out[i] = np.array(p.getMatrixFromQuaternion(self.hand.pad_frame(f)[1].tolist())).reshape(3, 3)[:, 2]
         return out
 
+    def press_force_ref(self, force_target: np.ndarray) -> np.ndarray:
+        """(3,) N, world: the force the arm's admittance holds for per-pad targets (5,) N.
+
+        A press (only fingers loaded, e.g. erasing's board) pushes the world with the sum of
+        its pads' forces along their normals; the hand feels the reverse. A grasp (the thumb
+        and a finger both loaded) squeezes with internal forces that cancel on the object
+        (the human's pads faced each other), so the arm holds 0 and the hand's force loop
+        holds the squeeze. Summing a grasp's targets along this hand's pad normals (its thumb
+        pad faces the index only to within ~82 deg, ``bodies.pinch.pinch_feasibility``) gave a
+        net force of the order of the grip that no fixed or held object answers: pipetting_0000's
+        arm rose to its 60 mm offset limit within 1.5 s and left the bulb."""
+        t_min = self.servo.target_min_n if self.servo is not None else 0.0
+        on = np.asarray(force_target, float) > t_min
+        if on[FINGERS.index("thumb")] and on[[FINGERS.index(f) for f in FINGERS if f != "thumb"]].any():
+            return np.zeros(3)
+        return -(np.where(on, force_target, 0.0)[:, None] * self.pad_normals()).sum(axis=0)
+
     def _arm_jacobian(self) -> np.ndarray:
         q_all = [s[0] for s in p.getJointStates(self.arm, self._movable, physicsClientId=self.client)]
         z = [0.0] * len(q_all)
@@ -464,9 +506,7 @@ class RobotPlatform:
         hand = np.asarray(hand, float).copy()
         tgt = None if force_target is None else np.nan_to_num(np.asarray(force_target, float), nan=0.0)
         if self.admittance is not None and self._ctrl_k % self._adm_every == 0:
-            f_ref = np.zeros(3)
-            if tgt is not None and np.any(tgt > 0):
-                f_ref = -(np.clip(tgt, 0, None)[:, None] * self.pad_normals()).sum(axis=0)
+            f_ref = np.zeros(3) if tgt is None else self.press_force_ref(tgt)
             dx = self.admittance.update(self.contact_force(), f_ref, self._adm_every * self._dt_ns * 1e-9)
             J = self._arm_jacobian()
             self._arm_offset_q = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(3), dx)
@@ -477,14 +517,24 @@ class RobotPlatform:
             touch = self.touch()
             for f, i in self._finger_act.items():
                 fi = FINGERS.index(f)
-                if tgt is not None and tgt[fi] > 0 and touch[fi] > s.contact_n:
-                    self._force_offset[i] += s.force_gain * (tgt[fi] - touch[fi]) * dt
-                else:  # no target or no contact: back to the position command
+                if tgt is not None and tgt[fi] > s.target_min_n:
+                    # FTF: close (or open) the pad at a rate proportional to the force error,
+                    # towards the contact if it does not touch yet, at most max_close_m_s
+                    v = np.clip(s.force_gain_m_per_n_s * (tgt[fi] - touch[fi]), -s.max_close_m_s, s.max_close_m_s)
+                    self._force_offset[i] = np.clip(self._force_offset[i] + v / self.lever_m[i] * dt,
+                                                    -s.max_offset_rad, s.max_offset_rad)
+                else:  # no target: back to the position command (~50 ms)
                     self._force_offset[i] *= 0.98
             hand = hand + self._force_offset
             if s.compliance_n_per_mm > 0:
+                # the linkage's deflection follows the drive's load through a first-order lag:
+                # fed back unfiltered (one step late, through PyBullet's stiff position servo)
+                # the loop gain at 1 kHz exceeds 1 and the drive chattered between +- its
+                # limit in free air (FORCE_ACT read 400 with nothing touched)
                 k_rad = s.compliance_n_per_mm * 1e3 * self.lever_m**2  # N m / rad at the drive
-                hand = hand - self.actuator_torques() / k_rad
+                alpha = min(1.0, dt / s.compliance_lag_s)
+                self._comp_offset += alpha * (self.actuator_torques() / k_rad - self._comp_offset)
+                hand = hand - self._comp_offset
         self.act_joints(np.asarray(q_arm, float) + self._arm_offset_q, hand)
         self.step()
 
