@@ -98,3 +98,66 @@ def test_admittance_keeps_a_press_in_band_on_boards_of_different_heights(tmp_pat
         assert BAND_N[0] <= held[offset] <= BAND_N[1], (offset, held)
     stiff, _ = press_board(None, 0.015, tmp_path)  # the stiff arm on the highest board
     assert stiff > BAND_N[1], stiff
+
+
+def test_free_hand_reads_no_load(tmp_path):
+    """In free air the compliant servo settles: its drives read ~0 (before the linkage
+    lag, the compliance fed back the drive's own torque unfiltered and the drives chattered
+    between +- their limit, FORCE_ACT 400 with nothing touched)."""
+    c = world.connect(solver_iterations=MIN_SOLVER_ITERATIONS)
+    try:
+        plat = RobotPlatform(c, "inspire_xarm6", tmp_path, hand_servo=HandServoConfig())
+        q, lo, hi = plat.arm_angles(), plat.kin.lower, plat.kin.upper
+        a = lo + 0.3 * (hi - lo)
+        plat.reset(q, a)
+        readings = []
+        for _ in range(300):
+            plat.control_step(q, a)
+            readings.append(plat.hand_force_readings())
+        plat.close()
+    finally:
+        world.disconnect(c)
+    assert np.max(readings[100:]) < 40, np.max(readings[100:], axis=0)  # < 0.3 N at the index
+
+
+def test_force_loop_reaches_and_holds_a_target_short_of_the_position_command(tmp_path):
+    """A grasp target (thumb and index) on an index commanded 5 % of its travel short of a
+    rigid block: the FTF loop closes the pad onto the block and holds the target."""
+    c = world.connect(solver_iterations=MIN_SOLVER_ITERATIONS)
+    try:
+        plat = RobotPlatform(c, "inspire_xarm6", tmp_path, hand_servo=HandServoConfig())
+        q, lo, hi = plat.arm_angles(), plat.kin.lower, plat.kin.upper
+        i = plat.spec.actuators.index(FINGER_ACTUATOR["index"])
+        a = lo.copy()
+        a[i] = lo[i] + 0.45 * (hi[i] - lo[i])
+        plat.hand.reset(a)
+        pos, quat = plat.hand.pad_frame("index")
+        normal = np.array(p.getMatrixFromQuaternion(quat.tolist())).reshape(3, 3)[:, 2]
+        plat.reset(q, lo)
+        make_box(c, (0.01, 0.01, 0.01), pos + normal * 0.0095, quat)  # face 0.5 mm beyond the pad at 45 %
+        cmd = lo.copy()
+        cmd[i] = lo[i] + 0.40 * (hi[i] - lo[i])
+        target = np.array([1.0, 1.5, 0.0, 0.0, 0.0])
+        assert plat.is_grasp(target) and not np.any(plat.press_force_ref(target))
+        lp, force = LowPass(), []
+        for _ in range(1000):
+            plat.control_step(q, cmd, target)
+            force.append(lp(float(plat.touch()[FINGERS.index("index")])))
+        plat.close()
+    finally:
+        world.disconnect(c)
+    held = np.asarray(force[-300:])
+    assert abs(held.mean() - 1.5) < 0.2 and held.max() < 1.5 * 1.15, (held.mean(), held.max())
+
+
+def test_a_press_target_is_held_by_the_arm_along_the_pad_normals(tmp_path):
+    c = world.connect(solver_iterations=MIN_SOLVER_ITERATIONS)
+    try:
+        plat = RobotPlatform(c, "inspire_xarm6", tmp_path, hand_servo=HandServoConfig(), admittance=AdmittanceConfig())
+        n = plat.pad_normals()
+        press = np.array([0.0, 1.0, 2.0, 0.0, 0.0])
+        assert not plat.is_grasp(press)
+        np.testing.assert_allclose(plat.press_force_ref(press), -(1.0 * n[1] + 2.0 * n[2]))
+        plat.close()
+    finally:
+        world.disconnect(c)

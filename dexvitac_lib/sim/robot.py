@@ -198,8 +198,11 @@ class AdmittanceConfig:
             = 25 N s/m): a 5 cm/s approach onto a rigid board then peaks at ~15 N (20 ms
             low-passed), against ~35 N with M = 0.5 kg critically damped (measured with
             tests/test_sim_robot_control.py's press).
-        tracking_stiffness_n_per_m: K while a force target is held (a weak spring keeps the
-            offset from drifting; the force error does the work).
+        tracking_stiffness_n_per_m: K along the force reference while a force target is held
+            (a weak spring keeps the offset from drifting; the force error does the work);
+            across it K stays ``stiffness_n_per_m``, so a reference the contact cannot answer
+            sideways (a pad normal tilted off the board's) does not slide the hand away
+            (erasing_0002 drifted 60 mm along the board with K = 20 N/m on all three axes).
         rate_hz: 250 Hz, xArm's servo cycle (RealMan's force loop is 200-1000 Hz).
         max_offset_m: the offset is bounded (a safety limit, as real force modes have).
     """
@@ -232,9 +235,13 @@ class ArmAdmittance:
         """Integrate one control period with the sensed force on the hand ``force`` (3,) N
         and the force to hold ``force_ref`` (3,) N; returns the offset (3,) m."""
         c = self.cfg
-        k = c.tracking_stiffness_n_per_m if np.any(force_ref) else c.stiffness_n_per_m
+        k = c.stiffness_n_per_m * np.eye(3)
+        ref = np.asarray(force_ref, float)
+        if np.any(ref):  # force-tracked along the reference only, as real force modes pick an axis
+            u = ref / np.linalg.norm(ref)
+            k += (c.tracking_stiffness_n_per_m - c.stiffness_n_per_m) * np.outer(u, u)
         d = 2.0 * c.damping_ratio * np.sqrt(max(c.stiffness_n_per_m, 1.0) * c.mass_kg)
-        a = (np.asarray(force) - np.asarray(force_ref) - d * self.v - k * self.x) / c.mass_kg
+        a = (np.asarray(force) - ref - d * self.v - k @ self.x) / c.mass_kg
         self.v += a * dt  # semi-implicit Euler: stable for these gains at >= 50 Hz
         self.x += self.v * dt
         n = np.linalg.norm(self.x)
@@ -477,11 +484,22 @@ class RobotPlatform:
         pad faces the index only to within ~82 deg, ``bodies.pinch.pinch_feasibility``) gave a
         net force of the order of the grip that no fixed or held object answers: pipetting_0000's
         arm rose to its 60 mm offset limit within 1.5 s and left the bulb."""
-        t_min = self.servo.target_min_n if self.servo is not None else 0.0
-        on = np.asarray(force_target, float) > t_min
-        if on[FINGERS.index("thumb")] and on[[FINGERS.index(f) for f in FINGERS if f != "thumb"]].any():
+        if self.is_grasp(force_target):
             return np.zeros(3)
+        on = np.asarray(force_target, float) > self._target_min_n
         return -(np.where(on, force_target, 0.0)[:, None] * self.pad_normals()).sum(axis=0)
+
+    @property
+    def _target_min_n(self) -> float:
+        return self.servo.target_min_n if self.servo is not None else 0.0
+
+    def is_grasp(self, force_target: np.ndarray) -> bool:
+        """Whether per-pad targets (5,) N load the thumb and a finger together (a grasp: the
+        hand's force loop holds it) rather than fingers alone (a press: the arm's admittance
+        holds it; the fingers keep their position command, so two loops never fight over
+        one force)."""
+        on = np.asarray(force_target, float) > self._target_min_n
+        return bool(on[0] and on[1:].any())  # FINGERS order: thumb first
 
     def _arm_jacobian(self) -> np.ndarray:
         q_all = [s[0] for s in p.getJointStates(self.arm, self._movable, physicsClientId=self.client)]
@@ -515,12 +533,18 @@ class RobotPlatform:
         if s is not None:
             dt = self._dt_ns * 1e-9
             touch = self.touch()
+            torques = self.actuator_torques()
+            grasp = tgt is not None and self.is_grasp(tgt)
             for f, i in self._finger_act.items():
                 fi = FINGERS.index(f)
-                if tgt is not None and tgt[fi] > s.target_min_n:
+                if tgt is not None and tgt[fi] > s.target_min_n and grasp:
                     # FTF: close (or open) the pad at a rate proportional to the force error,
-                    # towards the contact if it does not touch yet, at most max_close_m_s
-                    v = np.clip(s.force_gain_m_per_n_s * (tgt[fi] - touch[fi]), -s.max_close_m_s, s.max_close_m_s)
+                    # towards the contact if it does not touch yet, at most max_close_m_s. The
+                    # finger's load is its pad's reading; while the pad reads nothing but bare
+                    # links are loaded (the pad cannot see them), the drive's reading at the
+                    # pad (FORCE_ACT), what the real hand's own force control acts on
+                    load = touch[fi] if touch[fi] > s.contact_n else abs(torques[i]) / self.lever_m[i]
+                    v = np.clip(s.force_gain_m_per_n_s * (tgt[fi] - load), -s.max_close_m_s, s.max_close_m_s)
                     self._force_offset[i] = np.clip(self._force_offset[i] + v / self.lever_m[i] * dt,
                                                     -s.max_offset_rad, s.max_offset_rad)
                 else:  # no target: back to the position command (~50 ms)
@@ -533,7 +557,7 @@ class RobotPlatform:
                 # limit in free air (FORCE_ACT read 400 with nothing touched)
                 k_rad = s.compliance_n_per_mm * 1e3 * self.lever_m**2  # N m / rad at the drive
                 alpha = min(1.0, dt / s.compliance_lag_s)
-                self._comp_offset += alpha * (self.actuator_torques() / k_rad - self._comp_offset)
+                self._comp_offset += alpha * (torques / k_rad - self._comp_offset)
                 hand = hand - self._comp_offset
         self.act_joints(np.asarray(q_arm, float) + self._arm_offset_q, hand)
         self.step()
