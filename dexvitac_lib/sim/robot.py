@@ -29,10 +29,13 @@ below the wrist, in the same task scenes as the human rig.
   * the hand's force-limited position servo (:class:`HandServoConfig`): each actuator's
     drive saturates at its RH56 force threshold (``FORCE_SET`` 0..1000 units,
     :data:`NEWTONS_PER_FORCE_UNIT`), reports ``FORCE_ACT`` readings
-    (:meth:`RobotPlatform.hand_force_readings`), and yields with a finger compliance;
-    with per-pad force targets, an FTF-style integral loop holds them on contact (1 kHz);
+    (:meth:`RobotPlatform.hand_force_readings`), and yields with a finger compliance
+    (a 5 ms linkage lag); with per-pad force targets on a grasp (the thumb loaded), an
+    FTF-style loop closes each pad towards its contact and holds its target (1 kHz);
   * the arm's Cartesian admittance (:class:`AdmittanceConfig`, 250 Hz) on a wrist F/T
-    model (:meth:`RobotPlatform.contact_force`), mapped to joints by the flange Jacobian.
+    model (:meth:`RobotPlatform.contact_force`), mapped to joints by the flange Jacobian;
+    a press's targets (fingers only) are its force reference, tracked along their sum's
+    direction only (:meth:`RobotPlatform.press_force_ref`).
   Measured (tests/test_sim_robot_control.py): a finger closing on a rigid block stays
   within 15 % of its threshold (20 ms low-passed; the stiff servo reaches 2-3x); a press
   2.5 cm +- 1.5 cm past contact holds 1-9 N on the compliant arm, > 9 N on the stiff one.
@@ -478,7 +481,7 @@ class RobotPlatform:
 
         A press (only fingers loaded, e.g. erasing's board) pushes the world with the sum of
         its pads' forces along their normals; the hand feels the reverse. A grasp (the thumb
-        and a finger both loaded) squeezes with internal forces that cancel on the object
+        loaded, :meth:`is_grasp`) squeezes with internal forces that cancel on the object
         (the human's pads faced each other), so the arm holds 0 and the hand's force loop
         holds the squeeze. Summing a grasp's targets along this hand's pad normals (its thumb
         pad faces the index only to within ~82 deg, ``bodies.pinch.pinch_feasibility``) gave a
@@ -494,12 +497,11 @@ class RobotPlatform:
         return self.servo.target_min_n if self.servo is not None else 0.0
 
     def is_grasp(self, force_target: np.ndarray) -> bool:
-        """Whether per-pad targets (5,) N load the thumb and a finger together (a grasp: the
-        hand's force loop holds it) rather than fingers alone (a press: the arm's admittance
-        holds it; the fingers keep their position command, so two loops never fight over
-        one force)."""
-        on = np.asarray(force_target, float) > self._target_min_n
-        return bool(on[0] and on[1:].any())  # FINGERS order: thumb first
+        """Whether per-pad targets (5,) N load the thumb (a grasp, or the onset of one: the
+        thumb opposes the fingers; the hand's force loop holds it) rather than fingers alone
+        (a press: the arm's admittance holds it; the fingers keep their position command, so
+        two loops never fight over one force)."""
+        return bool(np.asarray(force_target, float)[0] > self._target_min_n)  # FINGERS order: thumb first
 
     def _arm_jacobian(self) -> np.ndarray:
         q_all = [s[0] for s in p.getJointStates(self.arm, self._movable, physicsClientId=self.client)]
@@ -538,13 +540,10 @@ class RobotPlatform:
             for f, i in self._finger_act.items():
                 fi = FINGERS.index(f)
                 if tgt is not None and tgt[fi] > s.target_min_n and grasp:
-                    # FTF: close (or open) the pad at a rate proportional to the force error,
-                    # towards the contact if it does not touch yet, at most max_close_m_s. The
-                    # finger's load is its pad's reading; while the pad reads nothing but bare
-                    # links are loaded (the pad cannot see them), the drive's reading at the
-                    # pad (FORCE_ACT), what the real hand's own force control acts on
-                    load = touch[fi] if touch[fi] > s.contact_n else abs(torques[i]) / self.lever_m[i]
-                    v = np.clip(s.force_gain_m_per_n_s * (tgt[fi] - load), -s.max_close_m_s, s.max_close_m_s)
+                    # FTF: close (or open) the pad at a rate proportional to the error of its
+                    # tactile reading, towards the contact if it does not touch yet, at most
+                    # max_close_m_s; the force limit still caps the drive's whole load
+                    v = np.clip(s.force_gain_m_per_n_s * (tgt[fi] - touch[fi]), -s.max_close_m_s, s.max_close_m_s)
                     self._force_offset[i] = np.clip(self._force_offset[i] + v / self.lever_m[i] * dt,
                                                     -s.max_offset_rad, s.max_offset_rad)
                 else:  # no target: back to the position command (~50 ms)
