@@ -45,9 +45,10 @@ Action layouts (``Box`` float32; names :data:`ACTION_NAMES`):
   arm base frame, then the 6 hand actuators (rad) - the dataset's ``action`` feature.
 * ``"force_target"`` (18,): the same 13, then a target normal force per pad (N, thumb,
   index, middle, ring, little; 0 = none) - the dataset's ``action`` then ``action.force_target``
-  features (``features.ACTION_LAYOUTS``, listed in meta/info.json): on a
-  pad in contact the hand's force loop holds it, and the arm's admittance holds their sum
-  along the pads' normals.
+  features (``features.ACTION_LAYOUTS``, listed in meta/info.json): on a grasp (the
+  thumb's target set) the hand's force loop closes each pad onto its target; on a press
+  (fingers only) the arm's admittance holds their sum along the pads' normals
+  (``sim.robot.RobotPlatform.press_force_ref``).
 
 ``info``: ``t_s`` (s since the tare), ``success`` and ``reason`` (the task's outcome if the
 episode ended now), ``stats`` (the task's statistics: its public scalar and small array

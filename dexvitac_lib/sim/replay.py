@@ -13,7 +13,7 @@ measures what the embodiment gap costs before any learning.
 
 Two action layouts (``layout``): ``"position"`` (the paper's: pose + hand actuators) and
 ``"force_target"`` (plus the human's per-pad force from the denoised tactile, held by the
-robot's force loop and admittance on contact). ``controllers`` switches the robot's
+hand's force loop on a grasp and by the arm's admittance on a press). ``controllers`` switches the robot's
 low-level mechanisms (force-limited hand servo, arm admittance) for the ablation.
 
 Time: replay time 0 is the first anchor; the human episode started ~one tactile frame
@@ -29,15 +29,19 @@ default, contact-aware F_R with its approach pre-shape and per-operator glove ca
 retargeting, layout         pipetting  erasing  insertion  fruit
 ==========================  =========  =======  =========  =====
 plain, position             0/5        1/3      0/5        0/4
-plain, force_target         0/5        0/3      0/5        0/4
-contact, position           0/5        0/3      0/5        0/4
-contact, force_target       0/5        0/3      0/5        0/4
+plain, force_target         3/5        3/3      0/5        0/4
+contact, position           0/5        0/3      1/5        0/4
+contact, force_target       1/5        1/3      0/5        0/4
 ==========================  =========  =======  =========  =====
 
-Failure modes (contact, position): pipetting - the pads reach the force window but hold it
-too briefly; erasing - under-covered (0-75 %); insertion - the marker tips over (90 deg);
-fruit - not lifted, or the first fruit crushed at 4.4 N (threshold 4.3 N). The pads now
-carry the load; the thumb pad can face the index pad only to within ~82 deg of opposed
+(Before the force-loop review of ``sim.robot``: 1/17, 0/17, 0/17, 0/17 - the drives
+chattered at their force limit in free air, and a grasp's force targets summed along the
+non-opposed pad normals drove the arm 60 mm off the object.) Failure modes: pipetting -
+the squeeze reaches the window but holds it for less than the hidden hold time (bare index
+links carry part of the load the pad loop cannot see); insertion - the marker tips over
+(90 deg); fruit - dropped on the way or crushed through bare links (8.6 N against 8.2 N);
+erasing (contact) - the contact-aware pose misses the board (0-12 % coverage). The thumb
+pad can face the index pad only to within ~82 deg of opposed
 (``bodies.pinch.pinch_feasibility``). Which link touches the insertion marker first:
 ``tests/benchmarks/test_bench_insertion_contacts.py``.
 """
