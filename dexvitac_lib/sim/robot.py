@@ -518,10 +518,11 @@ class RobotPlatform:
             force_target: (5,) N per pad (FINGERS order) to hold on contact, NaN or <= 0 =
                 none (force-target actions), or None.
         Arm: with admittance, every 1/rate_hz the offset is integrated from
-        :meth:`contact_force` and mapped to joints through the flange Jacobian (damped
-        least squares). Hand: the servo's compliance moves each target back by its load
-        over the stiffness; on a pad in contact with a force target, an FTF-style integral
-        loop moves its actuator to hold that force (every step: 1 kHz).
+        :meth:`contact_force` (the reference: :meth:`press_force_ref`) and mapped to joints
+        through the flange Jacobian (damped least squares). Hand: the servo's compliance
+        moves each target back by its (5 ms-lagged) load over the stiffness; on a grasp
+        (:meth:`is_grasp`) each pad with a target is closed at a rate proportional to its
+        force error, touching or not, until it holds that force (every step: 1 kHz).
         """
         hand = np.asarray(hand, float).copy()
         tgt = None if force_target is None else np.nan_to_num(np.asarray(force_target, float), nan=0.0)
