@@ -31,7 +31,7 @@ def rigs(tmp_path_factory):
     for seed in (11, 12, 16):
         root = tmp_path_factory.mktemp(f"rig{seed}")
         cfg = random_rig(seed)
-        run_episode("calibration", seed, root / "cal", camera=False, config=cfg)  # 12 wrist stops, 16 taps
+        run_episode("calibration", seed, root / "cal", camera=False, config=cfg)  # 20 wrist stops, 40 taps
         run_episode("pipetting", seed, root / "held_out", camera=False, duration_s=3.0, config=cfg)
         out.append((root, cfg))
     return out
@@ -167,19 +167,17 @@ def test_latencies_near_truth_on_random_rigs(rigs):
 @pytest.mark.slow
 def test_pose_latency_within_2ms_of_truth_on_random_rigs(rigs):
     """Issue #16's 2 ms for the pose (the camera's, chained through the pose, is asserted
-    by notebook 02b and measured over rigs 11-20 by the benchmark: at most 1.69 ms)."""
+    by notebook 02b and measured over rigs 11-20 by the benchmark: at most 1.20 ms)."""
     for rig, s, err, _ in _errors_ms(rigs):
         if s == "pose":
             assert abs(err) <= 2.0, f"{rig} {s}: error {err:+.2f} ms"
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue #16's 2 ms is not met by the glove on every rig: it errs by +2.13 ms "
-                   "on random rig 12 (a tap's knee from the glove's 0.4 deg noise at 120 Hz is uncertain by ~2.5-3 ms, "
-                   "its tactile onset by ~1-2 ms, so the median of 15 taps by ~1 ms); over rigs 11-20 (tests/"
-                   "benchmarks/test_bench_calibration.py) |error| median / max: glove 0.86 / 2.13, pose 0.43 / 0.77, "
-                   "camera 1.01 / 1.69 ms")
 def test_glove_latency_within_2ms_of_truth_on_random_rigs(rigs):
+    """Issue #16's 2 ms for the glove: a tap's knee is uncertain by ~2.5-3 ms (the glove's
+    0.4 deg noise at 120 Hz), so it takes the routine's 40 taps (with 16 taps the median
+    erred by up to 2.13 ms, rig 12; over rigs 11-20 the benchmark now gives at most 1.21 ms)."""
     for rig, s, err, _ in _errors_ms(rigs):
         if s == "glove":
             assert abs(err) <= 2.0, f"{rig} {s}: error {err:+.2f} ms"

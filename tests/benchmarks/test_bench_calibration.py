@@ -5,17 +5,18 @@ camera refined per episode around it (``SyncConfig.prior_ns``, as ``align --meth
 --calibration`` does). Each held-out row also gives the p95 of the same alignment with the
 *true* latencies: the floor that nearest-frame matching and the jitter leave.
 
-Measured (32 px camera; ``DEXVITAC_CAL_RIGS=11:16`` 195 s and ``16:21`` 149 s): |estimate
-error| max over rigs 11-15 glove 2.13, pose 0.77, camera 1.34 ms; over rigs 16-20 glove
-1.66, pose 0.76, camera 1.69 ms. Camera held-out p95 <= 8.3 ms on 3 of 5 rigs (11-15; 9.0
-ms on rigs 11 and 12, whose floor is 8.0 and 7.7 ms: a camera error of ~1 ms moves a few
-matches to the next frame) and on 4 of 5 (16-20; 10.0 ms on rig 16, floor 8.0 ms); glove
-and pose on every rig. The per-episode refinement kept the prior on every rig.
+Measured (32 px camera; ``DEXVITAC_CAL_RIGS=11:21``, 356 s, with the default routine of 40
+taps and 20 wrist stops): |estimate error| median / max over rigs 11-20 glove 0.26 / 1.21, pose
+0.28 / 1.31, camera 0.82 / 1.20 ms, so every stream within 2 ms on 10 of 10 rigs (with the
+earlier 16 taps and 12 stops the glove reached 2.13 ms on rig 12). Held-out p95 <= 8.3 ms for
+glove and pose on every rig, for the camera on 7 of 10: 9.0 ms on rigs 11, 12 and 16, whose
+floor with the true latencies is 8.0, 7.7 and 8.0 ms (a camera error of ~1 ms moves a few
+matches to the next frame). The per-episode refinement kept the prior on every rig.
 
 Run ``nice -n 10 python -m pytest tests/benchmarks/test_bench_calibration.py -m benchmarks -s``
 (``DEXVITAC_CAL_RIGS=11:16`` picks the rig seeds, ``DEXVITAC_CAL_CAMERA=32`` the camera
-size in px, 0 for none). Each rig records the whole calibration routine (~18 simulated
-s) and a 2.5 s pipetting episode; about 1-2 min of one core per rig with the camera.
+size in px, 0 for none). Each rig records the whole calibration routine (~50 simulated
+s) and a 2.5 s pipetting episode; about half a minute of one core per rig with the camera.
 """
 from __future__ import annotations
 

@@ -65,16 +65,19 @@ class Calibration(Task):
             before the first tap (``run_episode(duration_s=...)``) has no taps.
         stops_per_cycle: wrist stops per cycle.
 
-    The defaults (4 cycles of 3 stops and 4 taps: 12 wrist stops and 16 taps, ~25 s) are
-    set by the estimator's per-landing uncertainty: a landing's instant from 60 Hz
-    tactile frame means and a knee from the glove's noise are uncertain by ~3-4 ms each,
-    so a median over 12-16 landings is good to ~1 ms.
+    The defaults (10 cycles of 2 stops and 4 taps: 20 wrist stops and 40 taps, ~50 s) are
+    set by the estimator's per-landing uncertainty. A tap's knee from the glove's 0.4 deg
+    noise at 120 Hz is uncertain by ~2.5-3 ms and its tactile onset by ~1-2 ms (spreads
+    per tap measured on rigs 11-25), so the median of n taps errs by ~1.25 x 3.3 / sqrt(n)
+    ms: with the earlier 16 taps ~1 ms rms over rigs 11-20, so some rig beyond 2 ms; 40
+    taps bring it to ~0.65 ms, 2 ms at ~3 sigma. The wrist stops' pose and camera knees
+    are sharper: 12 stops already gave them <= 1.7 ms, 20 keep that margin.
     """
 
     name = "calibration"
-    default_duration_s = 25.0
+    default_duration_s = 50.0
 
-    def __init__(self, rng: np.random.Generator, *, cycles: int = 4, stops_per_cycle: int = 3, **kw: Any):
+    def __init__(self, rng: np.random.Generator, *, cycles: int = 10, stops_per_cycle: int = 2, **kw: Any):
         super().__init__(rng, **kw)
         if not (1 <= cycles <= 10 and 0 <= stops_per_cycle <= 5):
             raise ConfigError(f"calibration: cycles must be 1-10 and stops_per_cycle 0-5, got {cycles}, {stops_per_cycle}")
