@@ -75,6 +75,9 @@ def test_camera_lag_from_image_motion_against_the_pose(lag_ms):
     motion += 0.05 * rng.standard_normal(motion.size) + 0.3 * ((t_true > land) & (t_true < land + 200))
     lag = calibration.camera_lag(t_true + lag_ms, motion, t_pose, _stop_movement(t_pose, land), land, cfg)
     assert lag is not None and abs(lag - lag_ms) <= 0.5, lag
+    narrow = calibration.CalibrationConfig(max_latency_ms=abs(lag_ms) - 10.0) if lag_ms else None
+    if narrow is not None:  # a lag beyond the search: refused, not pinned at the edge
+        assert calibration.camera_lag(t_true + lag_ms, motion, t_pose, _stop_movement(t_pose, land), land, narrow) is None
 
 
 def test_camera_lag_refuses_motion_that_does_not_follow_the_hand():

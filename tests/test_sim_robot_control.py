@@ -143,11 +143,15 @@ def test_force_loop_reaches_and_holds_a_target_short_of_the_position_command(tmp
         for _ in range(1000):
             plat.control_step(q, cmd, target)
             force.append(lp(float(plat.touch()[FINGERS.index("index")])))
+        offset = plat._force_offset[i]
+        plat.reset(q, lo)  # a new scene set-up: the loop's offsets do not carry over
+        reset_offsets = [plat._force_offset.copy(), plat._comp_offset.copy(), plat._arm_offset_q.copy()]
         plat.close()
     finally:
         world.disconnect(c)
     held = np.asarray(force[-300:])
     assert abs(held.mean() - 1.5) < 0.2 and held.max() < 1.5 * 1.15, (held.mean(), held.max())
+    assert offset > 0 and not any(np.any(o) for o in reset_offsets)
 
 
 def test_a_press_target_is_held_by_the_arm_along_the_pad_normals(tmp_path):

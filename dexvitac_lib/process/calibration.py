@@ -423,7 +423,8 @@ def camera_lag(t_cam: np.ndarray, motion: np.ndarray, t_pose: np.ndarray, track:
     Returns:
         the lag (camera stamp minus pose stamp of the same instant, ms), or None when the
         image motion does not follow the hand's (fewer than 10 frames, or the
-        displacement explains less than ``camera_min_r2`` of the motion's variance).
+        displacement explains less than ``camera_min_r2`` of the motion's variance) or
+        the best lag lies at the edge of the search (it may lie beyond it).
     """
     lags = np.arange(-cfg.max_latency_ms, cfg.max_latency_ms + 0.5, 1.0)
     best = None
@@ -441,6 +442,8 @@ def camera_lag(t_cam: np.ndarray, motion: np.ndarray, t_pose: np.ndarray, track:
         if not np.isfinite(sse).any():
             return None
         best = float(lags[int(np.argmin(sse))])
+        if centre is not None and abs(best) >= cfg.max_latency_ms - 1.0:
+            return None  # at the search's edge: the true lag may lie beyond it
     y = motion[frames]
     if 1.0 - float(sse.min()) / max(float(((y - y.mean()) ** 2).sum()), 1e-12) < cfg.camera_min_r2:
         return None

@@ -146,9 +146,12 @@ class HandServoConfig:
             closes per newton of force error, m/(N s) at the pad (divided by each
             actuator's lever to rad). The stiffest load a pad meets is a rigid face: the 2 N/mm
             linkage in series with the pad's 4 x 6 kN/m contact points, ~1.8 kN/m; 0.035
-            crosses over there at ~65 rad/s, where the 5 ms compliance lag costs 18 deg
-            (phase margin > 70 deg). The softest load, the pipette bulb's 450 N/m jaw, then
-            settles with a ~60 ms time constant, inside its 0.6-0.9 s hold. (The previous
+            crosses over there at ~65 rad/s, where the 5 ms compliance lag costs 18 deg and
+            the loop's one-step read delay ~4 deg (phase margin ~68 deg). The softest load, the
+            pipette bulb's 450 N/m jaw in series with the linkage (~370 N/m), then settles with
+            a ~80 ms time constant, inside its 0.6-0.9 s hold. The loop reads each pad's true
+            normal force every 1 ms step: a noise-free stand-in for the board's 1 kHz samples
+            (the 60 Hz frames, their bias, drift and ghosts are not in the loop). (The previous
             0.05 rad/(N s), 4 mm/(N s) at the pad, gave 0.2-0.8 s on the bulb.)
         max_close_m_s: the force loop's pad speed limit, m/s: a pad whose target is set before
             it touches closes towards the contact at most this fast (FTF closes the gripper
@@ -391,7 +394,7 @@ class RobotPlatform:
     # ------------------------------------------------------------------ control
     def reset(self, q_arm: np.ndarray, hand: np.ndarray) -> None:
         """Teleport the arm to ``q_arm`` (dof,) rad and the hand to actuators ``hand``
-        (scene set-up only), holding them there."""
+        (scene set-up only), holding them there; the low-level controllers start afresh."""
         q_arm = np.clip(np.asarray(q_arm, float), self.lower, self.upper)
         for j, v in zip(self.joints, q_arm):
             p.resetJointState(self.arm, j, float(v), 0.0, physicsClientId=self.client)
@@ -401,6 +404,11 @@ class RobotPlatform:
         p.resetBasePositionAndOrientation(self.hand.body, com[0], com[1], physicsClientId=self.client)
         p.resetBaseVelocity(self.hand.body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
         self.hand.reset(np.clip(np.asarray(hand, float), self.kin.lower, self.kin.upper))
+        self._force_offset[:] = 0.0
+        self._comp_offset[:] = 0.0
+        self._arm_offset_q[:] = 0.0
+        if self.admittance is not None:
+            self.admittance = ArmAdmittance(self.admittance.cfg)
         self.act_joints(q_arm, hand)
 
     def act_joints(self, q_arm: np.ndarray, hand: np.ndarray) -> None:
@@ -542,7 +550,7 @@ class RobotPlatform:
                 fi = FINGERS.index(f)
                 if tgt is not None and tgt[fi] > s.target_min_n and grasp:
                     # FTF: close (or open) the pad at a rate proportional to the error of its
-                    # tactile reading, towards the contact if it does not touch yet, at most
+                    # force (the pad's true normal force, see force_gain_m_per_n_s), towards the contact if it does not touch yet, at most
                     # max_close_m_s; the force limit still caps the drive's whole load
                     v = np.clip(s.force_gain_m_per_n_s * (tgt[fi] - touch[fi]), -s.max_close_m_s, s.max_close_m_s)
                     self._force_offset[i] = np.clip(self._force_offset[i] + v / self.lever_m[i] * dt,

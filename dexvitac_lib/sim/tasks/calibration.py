@@ -4,7 +4,7 @@ Not one of the paper's tasks and not training data: a short prompted routine the
 operator performs once per rig and session so that every stream sees sharp events at
 known common instants (:mod:`dexvitac_lib.process.calibration` estimates the latencies from it):
 
-The routine repeats a cycle (``cycles`` times, ~6 s each):
+The routine repeats a cycle (``cycles`` times, ~4.8 s each at the defaults):
 
 1. **Wrist stops** (``stops_per_cycle``) - the flat hand moves down onto the mat at a
    steady speed and is stopped by it: a force onset on the pads, the T265's position
@@ -79,8 +79,8 @@ class Calibration(Task):
 
     def __init__(self, rng: np.random.Generator, *, cycles: int = 10, stops_per_cycle: int = 2, **kw: Any):
         super().__init__(rng, **kw)
-        if not (1 <= cycles <= 10 and 0 <= stops_per_cycle <= 5):
-            raise ConfigError(f"calibration: cycles must be 1-10 and stops_per_cycle 0-5, got {cycles}, {stops_per_cycle}")
+        if not (1 <= cycles <= 25 and 0 <= stops_per_cycle <= 5):
+            raise ConfigError(f"calibration: cycles must be 1-25 and stops_per_cycle 0-5, got {cycles}, {stops_per_cycle}")
         op = self.operator
         # A person's tap: the fingertip lands at ~0.2-0.3 m/s (MCP at ~2.5-3.5 rad/s x a
         # 9 cm finger), rests ~0.1-0.2 s, lifts; a tapping rhythm of ~1.5-2 taps/s.
