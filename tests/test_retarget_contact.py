@@ -58,7 +58,9 @@ def test_contact_schedule_pre_shapes_over_the_approach_and_blends_out_after():
     with pytest.raises(ConfigError, match="close_s > 0"):
         ContactConfig(close_s=0.0, open_margin_m=0.01)  # a margin that would never close
     blend_only = ContactConfig(approach_s=0.3, blend_s=0.3, close_s=0.0, open_margin_m=0.0)
-    assert (contact_schedule(f, t, blend_only).open_m == 0).all()
+    b = contact_schedule(f, t, blend_only)  # no pre-shape margin; the blend starts 0.3 s before the 2.0 s onset
+    ramp = (t > 1.72) & (t < 2.0)
+    assert (b.open_m == 0).all() and (b.weight[t < 1.7, 1] == 0).all() and (0 < b.weight[ramp, 1]).all()
 
 
 def _pinch_frames(a_star: np.ndarray, shift_m: np.ndarray, n: int = 40):

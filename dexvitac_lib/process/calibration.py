@@ -365,8 +365,9 @@ def pose_track(t_ms: np.ndarray, position: np.ndarray, velocity: np.ndarray | No
     sample (more in low-confidence bursts): as much as the hand moves in 2-3 ms. The
     track's slow drift (the velocity's noise, integrated) is negligible over the ~1 s
     the knees and the camera lag are fitted in. The velocity is taken as time-aligned
-    with the position (the simulated T265's is the difference of its neighbouring
-    poses; a real T265's filtered velocity should be checked against its position once).
+    with the position (the simulated T265's is the exact derivative of its noise-free pose
+    estimate; a real T265's filtered velocity has noise and lag of its own, so it should be
+    checked against its position once).
 
     Args:
         t_ms: (N,) stamps, ms, increasing; position: (N, 3) m; velocity: (N, 3) m/s or None.

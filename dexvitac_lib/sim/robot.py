@@ -162,7 +162,6 @@ class HandServoConfig:
             deflection at a 5 N threshold (2.5 mm).
         target_min_n: a pad's force target is acted on above this (N): the retargeting's
             contact threshold on the denoised tactile (``ContactConfig.contact_n``).
-        contact_n: a pad reading above this (N) is in contact.
     """
 
     force_limit: bool = True
@@ -173,16 +172,15 @@ class HandServoConfig:
     max_close_m_s: float = 0.03
     max_offset_rad: float = 0.2
     target_min_n: float = 0.3
-    contact_n: float = 0.1
 
     def __post_init__(self) -> None:
         fs = np.atleast_1d(np.asarray(self.force_set))
         if np.any(fs < 0) or np.any(fs > FORCE_SET_MAX):
             raise ConfigError(f"HandServoConfig.force_set must lie in 0..{FORCE_SET_MAX}, got {self.force_set}")
         if min(self.compliance_n_per_mm, self.force_gain_m_per_n_s, self.target_min_n) < 0 or \
-                min(self.contact_n, self.compliance_lag_s, self.max_close_m_s, self.max_offset_rad) <= 0:
+                min(self.compliance_lag_s, self.max_close_m_s, self.max_offset_rad) <= 0:
             raise ConfigError("HandServoConfig: compliance_n_per_mm, force_gain_m_per_n_s, target_min_n >= 0 and "
-                              "contact_n, compliance_lag_s, max_close_m_s, max_offset_rad > 0 required")
+                              "compliance_lag_s, max_close_m_s, max_offset_rad > 0 required")
 
 
 @dataclass(frozen=True)
@@ -544,14 +542,14 @@ class RobotPlatform:
         if s is not None:
             dt = self._dt_ns * 1e-9
             touch = self.touch()
-            torques = self.actuator_torques()
             grasp = tgt is not None and self.is_grasp(tgt)
             for f, i in self._finger_act.items():
                 fi = FINGERS.index(f)
                 if tgt is not None and tgt[fi] > s.target_min_n and grasp:
                     # FTF: close (or open) the pad at a rate proportional to the error of its
-                    # force (the pad's true normal force, see force_gain_m_per_n_s), towards the contact if it does not touch yet, at most
-                    # max_close_m_s; the force limit still caps the drive's whole load
+                    # force (the pad's true normal force, see force_gain_m_per_n_s), towards
+                    # the contact if it does not touch yet, at most max_close_m_s; the force
+                    # limit still caps the drive's whole load
                     v = np.clip(s.force_gain_m_per_n_s * (tgt[fi] - touch[fi]), -s.max_close_m_s, s.max_close_m_s)
                     self._force_offset[i] = np.clip(self._force_offset[i] + v / self.lever_m[i] * dt,
                                                     -s.max_offset_rad, s.max_offset_rad)
@@ -565,7 +563,7 @@ class RobotPlatform:
                 # limit in free air (FORCE_ACT read 400 with nothing touched)
                 k_rad = s.compliance_n_per_mm * 1e3 * self.lever_m**2  # N m / rad at the drive
                 alpha = min(1.0, dt / s.compliance_lag_s)
-                self._comp_offset += alpha * (torques / k_rad - self._comp_offset)
+                self._comp_offset += alpha * (self.actuator_torques() / k_rad - self._comp_offset)
                 hand = hand - self._comp_offset
         self.act_joints(np.asarray(q_arm, float) + self._arm_offset_q, hand)
         self.step()

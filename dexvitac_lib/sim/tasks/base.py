@@ -447,6 +447,14 @@ def min_jerk(s: float) -> float:
     return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
 
 
+def phase_at(bounds: list[float], t: float) -> tuple[int, float]:
+    """The phase ``k`` a scripted move is in at ``t`` (``bounds``: its phases' increasing
+    start times as Python floats, the last one the end; clamped to the first and last
+    phase) and how far along it the min-jerk move is, 0..1."""
+    k = min(max(bisect.bisect_right(bounds, t) - 1, 0), len(bounds) - 2)
+    return k, min_jerk((t - bounds[k]) / (bounds[k + 1] - bounds[k]))
+
+
 class Tremor:
     """Slow random wrist wobble (m): a sum of a few random sinusoids, 0.5-3 Hz."""
 

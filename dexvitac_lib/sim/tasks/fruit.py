@@ -12,14 +12,13 @@ Success = at the end every fruit lies in the basket, none crushed, none dropped.
 """
 from __future__ import annotations
 
-import bisect
 from typing import Any
 
 import numpy as np
 import pybullet as p
 
 from dexvitac_lib.bodies.human_hand import HandParams
-from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_compound, min_jerk, pinch_prediction, series)
+from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, LowPass, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_compound, phase_at, pinch_prediction, series)
 
 FRUIT_RADIUS_M = 0.028
 BASKET_HALF_M = 0.07
@@ -171,8 +170,7 @@ class Fruit(Task):
         first = self._pose.command(self._home, self._axis, self._forward, s_open)
         hand.reset(pos=first.wrist_pos, quat=first.wrist_quat, q=first.joints)
         # phases within one fruit's time, as fractions: reach, descend, grip, lift, carry, lower, open, rise
-        self._phases = np.cumsum([0.0, 0.22, 0.1, 0.2, 0.1, 0.18, 0.06, 0.06, 0.08])
-        self._phase_list = [float(v) for v in self._phases]
+        self._phases = np.cumsum([0.0, 0.22, 0.1, 0.2, 0.1, 0.18, 0.06, 0.06, 0.08]).tolist()
         self._paths: dict[int, list[np.ndarray]] = {}
 
     def _path(self, i: int) -> list[np.ndarray]:
@@ -194,9 +192,7 @@ class Fruit(Task):
         i = self._i = self._fruit_now(t_s)
         touch = self.sense(hand, touch)
         u = (t_s - i * self._per) / self._per
-        ph = self._phase_list
-        k = min(max(bisect.bisect_right(ph, u) - 1, 0), len(ph) - 2)
-        a = min_jerk((u - ph[k]) / (ph[k + 1] - ph[k]))
+        k, a = phase_at(self._phases, u)
         sq = self._squeezes[i]
         path = self._path(i)
         where = path[k] + a * (path[k + 1] - path[k])

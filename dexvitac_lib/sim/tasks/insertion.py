@@ -22,7 +22,6 @@ within ``MAX_TILT_DEG`` of vertical, its lower end inside the tube's opening and
 """
 from __future__ import annotations
 
-import bisect
 import math
 from typing import Any
 
@@ -30,7 +29,7 @@ import numpy as np
 import pybullet as p
 
 from dexvitac_lib.bodies.human_hand import HandParams
-from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, make_compound, min_jerk, pinch_prediction, quat_from_euler, quat_to_matrix)
+from dexvitac_lib.sim.tasks.base import (CAMERA_SIZE_ERROR_M, TABLE_TOP_Z, GraspModel, HandCommand, PinchFamily, PinchPose, Squeeze, Task, Tremor, make_box, make_compound, phase_at, pinch_prediction, quat_from_euler, quat_to_matrix)
 
 # a slim permanent marker: 14 mm barrel, 110 mm long, 15 g (plastic barrel and felt
 # tip with ink; such markers weigh 10-20 g)
@@ -199,8 +198,7 @@ class Insertion(Task):
         first = self._pose.command(self._home, self._axis, self._forward, s_open)
         hand.reset(pos=first.wrist_pos, quat=first.wrist_quat, q=first.joints)
         # reach, descend, grip, lift, turn+carry, lower, open, rise
-        self._phases = np.cumsum([0.0, 0.18, 0.08, 0.14, 0.1, 0.2, 0.12, 0.06, 0.12]) * self.duration_s
-        self._phase_list = [float(v) for v in self._phases]
+        self._phases = (np.cumsum([0.0, 0.18, 0.08, 0.14, 0.1, 0.2, 0.12, 0.06, 0.12]) * self.duration_s).tolist()
         self._path: list[np.ndarray] | None = None
         self._turns: dict[float, np.ndarray] = {}  # _turn(0) and _turn(1), used most steps
 
@@ -241,9 +239,7 @@ class Insertion(Task):
 
     def command(self, t_s: float, hand, touch: np.ndarray) -> HandCommand:
         touch = self.sense(hand, touch)
-        ph = self._phase_list
-        k = min(max(bisect.bisect_right(ph, t_s) - 1, 0), len(ph) - 2)
-        a = min_jerk((t_s - ph[k]) / (ph[k + 1] - ph[k]))
+        k, a = phase_at(self._phases, t_s)
         if self._path is None:  # the waypoints are fixed by the plan
             lift = self._aim + [0, 0, 0.1]
             self._path = [self._home, self._aim + [0, 0, 0.05], self._aim, self._aim, lift, self._over, self._in,
@@ -251,7 +247,7 @@ class Insertion(Task):
         path = self._path
         where = path[k] + a * (path[k + 1] - path[k])
         turn = 0.0 if k < 4 else (a if k == 4 else 1.0)
-        if k == 3 and self.felt_axis is None and t_s >= 0.5 * (ph[3] + ph[4]):
+        if k == 3 and self.felt_axis is None and t_s >= 0.5 * (self._phases[3] + self._phases[4]):
             self.felt_axis = self.felt_marker_axis(hand)  # holding still, the grip settled
         sq = self._squeeze
         target = 0.0
